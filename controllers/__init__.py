@@ -1,0 +1,22 @@
+"""The controller family behind one small interface (see :mod:`controllers.base`).
+
+>>> import controllers, lab
+>>> ctrl = controllers.make("copr", lab.double_pendulum(), k_CoP=100)
+"""
+
+from controllers.base import Command, ContinuousController, Law, SampledController
+from controllers.registry import available, make, parameters, register
+
+# Importing the modules fills the registry.
+from controllers import lqr, saturation, copr  # noqa: E402,F401  isort: skip
+
+__all__ = [
+    "Command",
+    "ContinuousController",
+    "Law",
+    "SampledController",
+    "available",
+    "make",
+    "parameters",
+    "register",
+]

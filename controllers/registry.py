@@ -1,0 +1,68 @@
+"""Controllers by name: ``register`` (a decorator), ``make`` and ``available``.
+
+A factory is a class or function taking ``(model, **params)``.  ``make`` checks the
+parameter names against the factory's signature, so a misspelt gain is an error
+that lists what is allowed, never silently ignored.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable
+
+_REGISTRY: dict[str, Callable] = {}
+
+
+def register(name: str):
+    """Class or function decorator: ``@register("my_lqr")``."""
+
+    def deco(factory):
+        if name in _REGISTRY and _REGISTRY[name] is not factory:
+            raise ValueError(f"controller name {name!r} is already registered")
+        _REGISTRY[name] = factory
+        return factory
+
+    return deco
+
+
+def available() -> list[str]:
+    """Registered controller names, sorted."""
+    return sorted(_REGISTRY)
+
+
+def parameters(name: str) -> dict[str, object]:
+    """The parameters ``name`` accepts and their defaults."""
+    sig = inspect.signature(_factory(name))
+    return {
+        p.name: p.default
+        for i, p in enumerate(sig.parameters.values())
+        if i > 0 and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+    }
+
+
+def _factory(name: str):
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise ValueError(
+            f"controller = {name!r} is not registered; available: {', '.join(available())}"
+        ) from None
+
+
+def make(name: str, model, **params):
+    """Build controller ``name`` for ``model``."""
+    factory = _factory(name)
+    allowed = parameters(name)
+    unknown = sorted(set(params) - set(allowed))
+    if unknown:
+        raise ValueError(
+            f"unknown parameter(s) {unknown} for controller {name!r}; "
+            f"allowed: {', '.join(allowed) or '(none)'}"
+        )
+    ctrl = factory(model, **params)
+    if not hasattr(ctrl, "name"):
+        try:
+            ctrl.name = name
+        except AttributeError:
+            pass
+    return ctrl

@@ -1,0 +1,65 @@
+"""Ankle saturation as a wrapper: any controller, its ankle torque clamped so that
+the CoP of Eq. (5) stays inside the foot (``lqr_sat`` = this around ``lqr``).
+
+The limit is exact for the current state: with the other joints' torques fixed,
+Eq. (5) is a monotonic function of the ankle torque (``model.fn.ankle_range``), so the
+foot's edges map to one interval of ankle torque.  A static |tau_1| <= 0.1 m g
+ignores the normal force's change with the motion and behaves differently.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from controllers.base import Command, Law, split_state
+from controllers.registry import make, register
+
+
+class AnkleSaturation:
+    """Wraps ``inner`` (continuous or sampled) and clamps ``tau[0]`` into the foot."""
+
+    def __init__(self, inner, foot_m=(-0.1, 0.1)):
+        lo, hi = (float(f) for f in foot_m)
+        if not lo < 0.0 < hi:
+            raise ValueError(
+                f"foot_m = {foot_m!r} is not allowed: it must be (lo, hi), lo < 0 < hi"
+            )
+        self.inner = inner
+        self.model = inner.model
+        self.foot_m = (lo, hi)
+        self.kind = inner.kind
+        for attr in ("nz", "period_s"):
+            if hasattr(inner, attr):
+                setattr(self, attr, getattr(inner, attr))
+
+    def clamp(self, x, tau):
+        """tau with its ankle entry clamped; CasADi expressions or numbers."""
+        q, v = split_state(x, self.model.nq)
+        lo, hi = self.model.fn.ankle_range(q, v, tau, *self.foot_m)
+        ankle = ca.fmin(ca.fmax(tau[0], lo), hi)
+        return ca.vertcat(ankle, tau[1:])
+
+    # continuous face
+    def initial_state(self, x0):
+        return self.inner.initial_state(x0)
+
+    def law(self, x, z) -> Law:
+        law = self.inner.law(x, z)
+        tau = self.clamp(x, law.tau)
+        return Law(tau=tau, zdot=law.zdot, info={**law.info, "tau0_unclamped": law.tau[0]})
+
+    # sampled face
+    def reset(self, x0):
+        self.inner.reset(x0)
+
+    def control(self, t, x) -> Command:
+        cmd = self.inner.control(t, x)
+        u = np.array(self.clamp(np.asarray(x, float), np.asarray(cmd.u, float))).ravel()
+        return Command(u=u, info={**cmd.info, "tau0_unclamped": float(cmd.u[0])})
+
+
+@register("lqr_sat")
+def lqr_sat(model, Q=None, R=None, foot_m=(-0.1, 0.1)):
+    """LQR (Eq. 2) with the exact ankle saturation of Eq. (5)."""
+    return AnkleSaturation(make("lqr", model, Q=Q, R=R), foot_m=foot_m)

@@ -1,0 +1,21 @@
+"""balance-lab: humanoid balance controllers compared, after Stephens (IROS 2007)."""
+
+from lab.disturbances import Impulse, Push
+from lab.failure import FailureCriteria
+from lab.models import Model, build_model, double_pendulum, planar_biped
+from lab.params import ChainParams, Link
+from lab.simulate import Trajectory, simulate
+
+__all__ = [
+    "ChainParams",
+    "FailureCriteria",
+    "Impulse",
+    "Link",
+    "Model",
+    "Push",
+    "Trajectory",
+    "build_model",
+    "double_pendulum",
+    "planar_biped",
+    "simulate",
+]

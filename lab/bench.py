@@ -1,0 +1,107 @@
+"""Benchmarks (``balance-lab bench``): medians and spread over repeated runs, the
+alternatives side by side in one run, since these machines are noisy.
+
+Not timed tests: nothing here asserts a time.  It prints.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+
+from lab import rollout
+from lab.disturbances import Impulse
+from lab.models import double_pendulum
+from lab.simulate import simulate
+
+
+def timed(fn, repeats: int) -> list[float]:
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def summary(name: str, seconds: list[float], unit: float = 1e-3, label: str = "ms") -> str:
+    s = np.asarray(seconds) / unit
+    q1, q3 = np.percentile(s, [25, 75])
+    return (
+        f"{name:<44} median {statistics.median(s):9.2f} {label}   IQR [{q1:8.2f}, {q3:8.2f}]"
+        f"   min {s.min():8.2f}   n={len(s)}"
+    )
+
+
+def python_loop(model, controller, impulse_Ns: float, t_final: float, dt: float) -> np.ndarray:
+    """The alternative to the compiled rollout: the same compiled closed-loop step,
+    called once per step from Python."""
+    n_steps = int(round(t_final / dt))
+    step = rollout.step_function(controller, dt, 1)
+    W = np.zeros((model.nq, 1))
+    W[-1, 0] = 1.0
+    at = np.array([0.5])
+    x = np.concatenate([np.zeros(model.nx), controller.initial_state(np.zeros(model.nx))])
+    zero = np.zeros(1)
+    x = np.array(step(x, zero, np.array([impulse_Ns]), W, at)[0]).ravel()
+    for _ in range(n_steps - 1):
+        x = np.array(step(x, zero, zero, W, at)[0]).ravel()
+    return x
+
+
+def bench_simulator(repeats: int = 7, t_final: float = 5.0, dt: float = 1e-4) -> list[str]:
+    import controllers
+
+    model = double_pendulum()
+    lines = [f"closed-loop simulation, double pendulum, {t_final} s at dt = {dt} s, RK4"]
+    for name in ("lqr", "copr"):
+        ctrl = controllers.make(name, model)
+        simulate(model, ctrl, Impulse(10.0), t_final=t_final, dt=dt)  # compile once
+        lines.append(
+            summary(
+                f"{name}: compiled rollout (lab.simulate)",
+                timed(
+                    lambda c=ctrl: simulate(model, c, Impulse(10.0), t_final=t_final, dt=dt),
+                    repeats,
+                ),
+            )
+        )
+        lines.append(
+            summary(
+                f"{name}: same step, Python loop",
+                timed(
+                    lambda c=ctrl: python_loop(model, c, 10.0, t_final, dt), max(2, repeats // 3)
+                ),
+            )
+        )
+    return lines
+
+
+def bench_controllers(repeats: int = 3) -> list[str]:
+    """Per-step cost of every sampled controller over a closed-loop run."""
+    import controllers
+
+    model = double_pendulum()
+    lines = ["per-sample controller cost over a closed-loop 17 Ns trial (solve_us from info)"]
+    for name in controllers.available():
+        ctrl = controllers.make(name, model)
+        if ctrl.kind != "sampled":
+            lines.append(f"{name:<44} continuous: compiled into the rollout, no per-step cost")
+            continue
+        for _ in range(repeats):
+            traj = simulate(model, ctrl, Impulse(17.0))
+        us = traj.info.get("solve_us")
+        if us is not None:
+            lines.append(summary(f"{name}: solve time per sample", list(us * 1e-6), 1e-6, "us"))
+    return lines
+
+
+def main(repeats: int = 7) -> None:
+    jit = "on" if rollout.jit_enabled() else "off"
+    print(f"JIT: {jit} (BALANCE_LAB_JIT=0 to compare with CasADi's virtual machine)")
+    for line in bench_simulator(repeats):
+        print(line)
+    for line in bench_controllers():
+        print(line)

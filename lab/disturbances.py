@@ -1,0 +1,95 @@
+"""Disturbances: horizontal impulses and force pulses at a point of a link.
+
+A disturbance only describes itself.  The simulator asks it for its per-step
+horizontal force and impulse on a time grid (:meth:`per_step`) and applies them at
+the point ``(link, at)``; a disturbance never reaches into the simulator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from lab.params import check_positive, check_range
+
+
+def _check_point(link: int, at: float) -> None:
+    if not isinstance(link, (int, np.integer)):
+        raise ValueError(f"link = {link!r} is not allowed: it must be an integer link index")
+    check_range("at", at, 0.0, 1.0)
+
+
+def _check_time(t: float) -> None:
+    if not math.isfinite(float(t)) or t < 0:
+        raise ValueError(f"t = {t!r} is not allowed: it must be a finite time >= 0 s")
+
+
+@dataclass(frozen=True)
+class Impulse:
+    """An instantaneous horizontal impulse [N s] at fraction ``at`` of ``link``
+    (default: the middle of the top link, as in Section III), applied at time ``t`` as
+    ``v+ = v + M^-1 J^T p``.  Positive toward +x (a push from behind)."""
+
+    magnitude_Ns: float
+    link: int = -1
+    at: float = 0.5
+    t: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(float(self.magnitude_Ns)):
+            raise ValueError(
+                f"magnitude_Ns = {self.magnitude_Ns!r} is not allowed: it must be finite"
+            )
+        _check_point(self.link, self.at)
+        _check_time(self.t)
+
+    @property
+    def impulse_Ns(self) -> float:
+        return float(self.magnitude_Ns)
+
+    def per_step(self, n_steps: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(force_N, impulse_Ns) per step; the impulse lands at the start of the step
+        nearest to ``t``."""
+        force = np.zeros(n_steps)
+        impulse = np.zeros(n_steps)
+        k = int(round(self.t / dt))
+        if k < n_steps:
+            impulse[k] = self.magnitude_Ns
+        return force, impulse
+
+
+@dataclass(frozen=True)
+class Push:
+    """A constant horizontal force [N] for ``duration_s`` from time ``t`` at fraction
+    ``at`` of ``link`` (Table II: 205 N for 0.1 s).  Positive toward +x."""
+
+    force_N: float
+    duration_s: float
+    link: int = -1
+    at: float = 0.5
+    t: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(float(self.force_N)):
+            raise ValueError(f"force_N = {self.force_N!r} is not allowed: it must be finite")
+        check_positive("duration_s", self.duration_s)
+        _check_point(self.link, self.at)
+        _check_time(self.t)
+
+    @property
+    def impulse_Ns(self) -> float:
+        return float(self.force_N * self.duration_s)
+
+    def per_step(self, n_steps: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(force_N, impulse_Ns) per step.  A step that the pulse covers in part gets
+        the force times the covered fraction, so the total impulse is exact."""
+        starts = np.arange(n_steps) * dt
+        overlap = np.clip(
+            np.minimum(starts + dt, self.t + self.duration_s) - np.maximum(starts, self.t), 0.0, dt
+        )
+        return self.force_N * overlap / dt, np.zeros(n_steps)
+
+
+Disturbance = Impulse | Push

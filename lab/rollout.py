@@ -1,0 +1,255 @@
+"""Compiled closed-loop rollouts: the simulator's hot path, with no Python per step.
+
+A step advances ``[q; v; z]`` by one fixed RK4 step of Eq. (1) with the controller's
+law (continuous controllers) or a held torque (sampled ones).  The disturbance enters
+through per-step inputs: ``fx`` (horizontal force on each channel, [N]) and ``p``
+(horizontal impulse, [N s], applied at the start of the step as v+ = v + M^-1 J^T p).
+A channel is a point ``at`` on a link selected by the one-hot column ``W``.  Many steps
+are chained with ``Function.mapaccum`` into one Function.
+
+Like :mod:`lab.models`, this is a builder: symbols are created here and nowhere else.
+Compiled rollouts are cached per controller, so a sweep compiles each once.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import shutil
+import weakref
+
+import casadi as ca
+
+_CACHE: weakref.WeakKeyDictionary[object, dict] = weakref.WeakKeyDictionary()
+
+
+@functools.cache
+def jit_enabled() -> bool:
+    """Compile rollouts to C with CasADi's JIT?  ``BALANCE_LAB_JIT=0`` turns it off;
+    by default it is on wherever a C compiler (``$CC`` or ``gcc``) is found.  JIT and
+    CasADi's virtual machine give the same numbers; the JIT is about 5x faster."""
+    flag = os.environ.get("BALANCE_LAB_JIT", "auto").lower()
+    if flag in ("0", "false", "no", "off"):
+        return False
+    return shutil.which(os.environ.get("CC", "gcc")) is not None
+
+
+def compile_function(name, inputs, outputs, in_names, out_names) -> ca.Function:
+    """A Function with common subexpressions shared (4x fewer instructions for the
+    CoP regulator's step) and, where available, compiled to C."""
+    opts = {"cse": True}
+    if jit_enabled():
+        opts.update(jit=True, compiler="shell", jit_options={"flags": ["-O2"], "verbose": False})
+    return ca.Function(name, inputs, outputs, in_names, out_names, opts)
+
+
+def _cached(owner, key, build):
+    store = _CACHE.setdefault(owner, {})
+    if key not in store:
+        store[key] = build()
+    return store[key]
+
+
+def _force_basis(model, q, W, at):
+    """(nq, n_ch): generalized force of a unit horizontal force on each channel."""
+    n, n_ch = W.shape
+    cols = []
+    for c in range(n_ch):
+        col = ca.DM.zeros(n, 1)
+        for k in range(n):
+            J = getattr(model.fn, f"point{k}")(q, ca.DM.zeros(n), at[c])[2]
+            col = col + W[k, c] * J[0, :].T
+        cols.append(col)
+    return ca.horzcat(*cols)
+
+
+def _symbols(model, n_ch, nz):
+    n = model.nq
+    return dict(
+        x=ca.SX.sym("x", 2 * n + nz),
+        tau=ca.SX.sym("tau", n),
+        fx=ca.SX.sym("fx", n_ch),
+        p=ca.SX.sym("p", n_ch),
+        W=ca.SX.sym("W", n, n_ch),
+        at=ca.SX.sym("at", n_ch),
+    )
+
+
+def _rk4(f, x, dt):
+    k1 = f(x)
+    k2 = f(x + 0.5 * dt * k1)
+    k3 = f(x + 0.5 * dt * k2)
+    k4 = f(x + dt * k3)
+    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _step_expr(model, s, dt, torque_and_zdot):
+    """One RK4 step of [q; v; z] after the step's impulse, and the step's monitor
+    [cop, f_normal, f_tangent] at its start (after the impulse, with its force)."""
+    n = model.nq
+    x = s["x"]
+    q, v = x[:n], x[n : 2 * n]
+    G = _force_basis(model, q, s["W"], s["at"])
+    v = v + ca.solve(model.fn.M(q), ca.mtimes(G, s["p"]))
+    x = ca.vertcat(q, v, x[2 * n :])
+
+    def f(xx):
+        qq, vv = xx[:n], xx[n : 2 * n]
+        tau, zdot = torque_and_zdot(xx)
+        Q = ca.mtimes(_force_basis(model, qq, s["W"], s["at"]), s["fx"])
+        a = model.fn.forward_dynamics(qq, vv, tau, Q)
+        return ca.vertcat(vv, a, zdot)
+
+    tau0, _ = torque_and_zdot(x)
+    cop, fn, ft, _ = _outputs_expr(model, dict(s, x=x), tau0)
+    return _rk4(f, x, dt), ca.vertcat(cop, fn, ft)
+
+
+def _outputs_expr(model, s, tau):
+    n = model.nq
+    q, v = s["x"][:n], s["x"][n : 2 * n]
+    G = _force_basis(model, q, s["W"], s["at"])
+    Q = ca.mtimes(G, s["fx"])
+    f_ext = ca.vertcat(ca.sum1(s["fx"]), 0)
+    cop, fn, ft, com = model.fn.outputs(q, v, tau, Q, f_ext)
+    return [cop, fn, ft, com]
+
+
+OUTPUT_NAMES = ["cop", "f_normal", "f_tangent", "com"]
+MONITOR_NAMES = ["cop_min", "cop_max", "f_normal_min", "slip_max"]
+
+
+def _reduce_monitor(m):
+    """Per-chunk [min cop, max cop, min f_normal, max |f_t / f_n|] of per-step rows."""
+    return ca.vertcat(
+        ca.mmin(m[0, :]), ca.mmax(m[0, :]), ca.mmin(m[1, :]), ca.mmax(ca.fabs(m[2, :] / m[1, :]))
+    )
+
+
+def _chunked(step, nx, n_ch, k, extra_in):
+    """A Function advancing ``k`` steps: (x, fx, p, W, at[, ...]) -> (x_end, monitor)."""
+    x = ca.MX.sym("x", nx)
+    fx = ca.MX.sym("fx", n_ch, k)
+    p = ca.MX.sym("p", n_ch, k)
+    W = ca.MX.sym("W", step.size_in("W"))
+    at = ca.MX.sym("at", n_ch)
+    extra = [ca.MX.sym(name, step.size_in(name)) for name in extra_in]
+    args = {"x": x, "fx": fx, "p": p, "W": W, "at": at, **dict(zip(extra_in, extra))}
+    out = step.mapaccum(k).call(args)
+    X, m = out["x_next"], out["monitor"]
+    ins = [x] + extra + [fx, p, W, at]
+    names = ["x"] + list(extra_in) + ["fx", "p", "W", "at"]
+    return ca.Function("chunk", ins, [X[:, -1], _reduce_monitor(m)], names, ["x_end", "monitor"])
+
+
+def continuous(controller, record_every: int, dt: float, n_ch: int):
+    """(chunk, outputs, info_names) for a continuous controller.
+
+    ``chunk(x, fx, p, W, at) -> x_end, monitor`` advances ``record_every`` steps; map it
+    with ``mapaccum`` over a trial.  ``outputs(x, fx, W, at) -> tau, cop, f_normal,
+    f_tangent, com, info...`` evaluates a recorded sample.
+    """
+    step, out_fn, info_names = _continuous_parts(controller, dt, n_ch)
+    nx = controller.model.nx + controller.nz
+    chunk = _cached(
+        controller,
+        ("chunk", dt, n_ch, record_every),
+        lambda: _chunked(step, nx, n_ch, record_every, []),
+    )
+    return chunk, out_fn, info_names
+
+
+def _continuous_parts(controller, dt: float, n_ch: int):
+    model = controller.model
+
+    def build():
+        s = _symbols(model, n_ch, controller.nz)
+        n = model.nq
+
+        def torque_and_zdot(xx):
+            law = controller.law(xx[: 2 * n], xx[2 * n :])
+            return law.tau, law.zdot
+
+        x_next, mon = _step_expr(model, s, dt, torque_and_zdot)
+        step = compile_function(
+            "closed_loop_step",
+            [s["x"], s["fx"], s["p"], s["W"], s["at"]],
+            [x_next, mon],
+            ["x", "fx", "p", "W", "at"],
+            ["x_next", "monitor"],
+        )
+        law = controller.law(s["x"][: 2 * n], s["x"][2 * n :])
+        info_names = sorted(law.info)
+        outs = [law.tau] + _outputs_expr(model, s, law.tau) + [law.info[k] for k in info_names]
+        out_fn = compile_function(
+            "closed_loop_outputs",
+            [s["x"], s["fx"], s["W"], s["at"]],
+            outs,
+            ["x", "fx", "W", "at"],
+            ["tau"] + OUTPUT_NAMES + [f"info_{k}" for k in info_names],
+        )
+        return step, out_fn, info_names
+
+    return _cached(controller, ("continuous", dt, n_ch), build)
+
+
+def step_function(controller, dt: float, n_ch: int):
+    """The compiled single closed-loop step (for benchmarks and debugging)."""
+    return _continuous_parts(controller, dt, n_ch)[0]
+
+
+def plant(model, dt: float, n_ch: int):
+    """(step, jump, outputs) for a sampled controller's plant, torque held.
+
+    ``step(x, tau, fx, p, W, at) -> x_next, monitor``; ``jump(x, p, W, at)`` applies an
+    impulse; ``outputs(x, tau, fx, W, at)`` evaluates a recorded sample.
+    """
+
+    def build():
+        s = _symbols(model, n_ch, 0)
+        x_next, mon = _step_expr(model, s, dt, lambda xx: (s["tau"], ca.DM.zeros(0, 1)))
+        step = compile_function(
+            "plant_step",
+            [s["x"], s["tau"], s["fx"], s["p"], s["W"], s["at"]],
+            [x_next, mon],
+            ["x", "tau", "fx", "p", "W", "at"],
+            ["x_next", "monitor"],
+        )
+        n = model.nq
+        q, v = s["x"][:n], s["x"][n:]
+        G = _force_basis(model, q, s["W"], s["at"])
+        jump = compile_function(
+            "impulse_jump",
+            [s["x"], s["p"], s["W"], s["at"]],
+            [ca.vertcat(q, v + ca.solve(model.fn.M(q), ca.mtimes(G, s["p"])))],
+            ["x", "p", "W", "at"],
+            ["x_plus"],
+        )
+        out_fn = compile_function(
+            "plant_outputs",
+            [s["x"], s["tau"], s["fx"], s["W"], s["at"]],
+            _outputs_expr(model, s, s["tau"]),
+            ["x", "tau", "fx", "W", "at"],
+            OUTPUT_NAMES,
+        )
+        return step, jump, out_fn
+
+    return _cached(model, ("plant", dt, n_ch), build)
+
+
+def plant_chunk(model, dt: float, n_ch: int, k: int):
+    """``chunk(x, tau, fx, p, W, at) -> x_end, monitor`` over ``k`` steps, torque held."""
+    step, _, _ = plant(model, dt, n_ch)
+    return _cached(
+        model, ("pchunk", dt, n_ch, k), lambda: _chunked(step, model.nx, n_ch, k, ["tau"])
+    )
+
+
+def mapped_accum(fn, n: int, owner, key):
+    """``fn.mapaccum(n)``, cached."""
+    return _cached(owner, ("mapaccum", key, n), lambda: fn.mapaccum(n))
+
+
+def mapped(fn, n: int, owner, key):
+    """``fn.map(n)``, cached."""
+    return _cached(owner, ("map", key, n), lambda: fn.map(n))

@@ -1,0 +1,255 @@
+"""Fixed-step closed-loop simulation -> :class:`Trajectory`.
+
+Both controller kinds are served (see :mod:`controllers.base`):
+
+* continuous: the closed loop, internal controller state included, is one compiled
+  RK4 rollout (:mod:`lab.rollout`); stiff internal states such as the CoP
+  regulator's integrated torque (K_tau = 1e4) are integrated together with the plant.
+* sampled: ``control(t, x)`` is called every ``period_s``; between samples the plant
+  runs as a compiled rollout with the torque held (zero-order hold).
+
+Failure detection runs vectorised over the finished trajectory (:mod:`lab.failure`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from lab import rollout
+from lab.disturbances import Impulse, Push
+from lab.failure import FailureCriteria
+from lab.params import check_positive
+
+
+@dataclass
+class Trajectory:
+    """A simulated trial.  Arrays are indexed by recorded sample ``k`` at ``t[k]``;
+    ``monitor`` holds per-interval extremes over every simulation step (see
+    :meth:`lab.failure.FailureCriteria.evaluate`)."""
+
+    t: np.ndarray
+    q: np.ndarray
+    v: np.ndarray
+    tau: np.ndarray
+    cop: np.ndarray
+    f_normal: np.ndarray
+    f_tangent: np.ndarray
+    com: np.ndarray
+    info: dict[str, np.ndarray]
+    failure: str | None
+    failure_time: float | None
+    failure_detail: str = ""
+    monitor: dict[str, np.ndarray] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def recovered(self) -> bool:
+        return self.failure is None
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.hstack([self.q, self.v])
+
+    def to_frame(self, every: int = 1) -> pd.DataFrame:
+        """Tidy DataFrame, one row per (decimated) sample, unit-suffixed columns."""
+        sl = slice(None, None, every)
+        cols: dict[str, np.ndarray] = {"t_s": self.t[sl]}
+        for i in range(self.q.shape[1]):
+            cols[f"q{i}_rad"] = self.q[sl, i]
+        for i in range(self.v.shape[1]):
+            cols[f"v{i}_radps"] = self.v[sl, i]
+        for i in range(self.tau.shape[1]):
+            cols[f"tau{i}_Nm"] = self.tau[sl, i]
+        cols["cop_m"] = self.cop[sl]
+        cols["f_normal_N"] = self.f_normal[sl]
+        cols["f_tangent_N"] = self.f_tangent[sl]
+        cols["com_x_m"] = self.com[sl, 0]
+        cols["com_z_m"] = self.com[sl, 1]
+        for k, val in self.info.items():
+            cols[k] = val[sl]
+        return pd.DataFrame(cols)
+
+
+def _channels(model, disturbances, n_steps, dt):
+    """Per-step force and impulse inputs, one channel per disturbance."""
+    ds = [d for d in disturbances if d is not None]
+    if not ds:
+        ds = [Impulse(0.0)]
+    n_ch = len(ds)
+    W = np.zeros((model.nq, n_ch))
+    at = np.zeros(n_ch)
+    fx = np.zeros((n_ch, n_steps))
+    p = np.zeros((n_ch, n_steps))
+    for c, d in enumerate(ds):
+        if not isinstance(d, (Impulse, Push)):
+            raise ValueError(f"disturbance = {d!r} is not allowed: use lab.Impulse or lab.Push")
+        W[model.check_link(d.link), c] = 1.0
+        at[c] = d.at
+        fx[c], p[c] = d.per_step(n_steps, dt)
+    return W, at, fx, p
+
+
+def _record_stride(n_steps: int, dt: float, record_dt: float, period_steps: int = 0) -> int:
+    """Steps per recorded sample: the largest divisor of the trial (and of the control
+    period) not above ``record_dt / dt``."""
+    want = max(1, int(round(record_dt / dt)))
+    base = math.gcd(n_steps, period_steps) if period_steps else n_steps
+    return max(d for d in range(1, want + 1) if base % d == 0)
+
+
+def simulate(
+    model,
+    controller,
+    disturbance=None,
+    *,
+    t_final: float = 5.0,
+    dt: float = 1e-4,
+    x0=None,
+    criteria: FailureCriteria | None = None,
+    record_dt: float = 1e-3,
+) -> Trajectory:
+    """Simulate ``controller`` on ``model`` from ``x0`` (default upright rest) under
+    ``disturbance`` (an :class:`Impulse`, a :class:`Push`, a list of them, or None).
+
+    ``dt`` is the fixed RK4 step [s] and ``t_final`` the simulated time [s].  The
+    trajectory is recorded every ``record_dt`` [s] (rounded to whole steps); failure
+    detection still sees every step, through per-interval extremes of the CoP, the
+    normal force and the friction ratio.
+    """
+    check_positive("t_final", t_final)
+    check_positive("dt", dt)
+    check_positive("record_dt", record_dt)
+    n_steps = int(round(t_final / dt))
+    if n_steps < 1 or abs(n_steps * dt - t_final) > 1e-9 * max(1.0, t_final):
+        raise ValueError(
+            f"t_final = {t_final!r} is not allowed with dt = {dt!r}: t_final must be a whole "
+            "number of steps"
+        )
+    if controller.model.nq != model.nq:
+        raise ValueError(
+            f"controller was built for a model with nq = {controller.model.nq}, "
+            f"but the simulated model has nq = {model.nq}"
+        )
+    x0 = np.zeros(model.nx) if x0 is None else np.asarray(x0, dtype=float).ravel()
+    if x0.shape != (model.nx,) or not np.isfinite(x0).all():
+        raise ValueError(f"x0 = {x0!r} is not allowed: it must be {model.nx} finite numbers")
+    criteria = criteria or FailureCriteria()
+    dists = disturbance if isinstance(disturbance, (list, tuple)) else [disturbance]
+    W, at, fx, p = _channels(model, dists, n_steps, dt)
+    n_ch = W.shape[1]
+
+    kind = getattr(controller, "kind", None)
+    if kind == "continuous":
+        k = _record_stride(n_steps, dt, record_dt)
+        n_rec = n_steps // k
+        chunk, out_fn, info_names = rollout.continuous(controller, k, dt, n_ch)
+        roll = rollout.mapped_accum(chunk, n_rec, controller, ("chunk", dt, n_ch, k))
+        z0 = np.asarray(controller.initial_state(x0), dtype=float).ravel()
+        xs0 = np.concatenate([x0, z0])
+        X, mon = roll(xs0, fx, p, W, at)
+        X = np.hstack([xs0[:, None], np.array(X)])
+        mon = np.array(mon)
+        outputs = rollout.mapped(out_fn, n_rec + 1, controller, ("out", dt, n_ch))
+        out = outputs(X, _at_records(fx, k), W, at)
+        tau = np.array(out[0]).T
+        info = {k_: np.array(o).ravel() for k_, o in zip(info_names, out[5:])}
+        cop, f_n, f_t = (np.array(o).ravel() for o in out[1:4])
+        com = np.array(out[4]).T
+    elif kind == "sampled":
+        check_positive("period_s", controller.period_s)
+        n_sub = int(round(controller.period_s / dt))
+        if n_sub < 1 or not math.isclose(n_sub * dt, controller.period_s, rel_tol=1e-9):
+            raise ValueError(
+                f"period_s = {controller.period_s!r} is not allowed with dt = {dt!r}: the "
+                "control period must be a whole number of simulation steps"
+            )
+        k = _record_stride(n_steps, dt, record_dt, n_sub)
+        n_rec = n_steps // k
+        X, tau, mon, info = _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k, dt)
+        _, _, out_fn = rollout.plant(model, dt, n_ch)
+        outputs = rollout.mapped(out_fn, n_rec + 1, model, ("pout", dt, n_ch))
+        cop, f_n, f_t, com = outputs(X, tau.T, _at_records(fx, k), W, at)
+        cop, f_n, f_t = (np.array(o).ravel() for o in (cop, f_n, f_t))
+        com = np.array(com).T
+    else:
+        raise ValueError(
+            f"controller = {controller!r} is not allowed: its kind must be 'continuous' or "
+            "'sampled' (see controllers.base)"
+        )
+
+    t = np.arange(n_rec + 1) * (k * dt)
+    nq = model.nq
+    q, v = X[:nq].T, X[nq : 2 * nq].T
+    monitor = dict(zip(rollout.MONITOR_NAMES, mon))
+    failure, t_fail, detail = criteria.evaluate(t, q, v, monitor)
+    return Trajectory(
+        t=t,
+        q=q,
+        v=v,
+        tau=tau,
+        cop=cop,
+        f_normal=f_n,
+        f_tangent=f_t,
+        com=com,
+        info=info,
+        failure=failure,
+        failure_time=t_fail,
+        failure_detail=detail,
+        monitor=monitor,
+        meta={"dt": dt, "t_final": t_final, "record_dt": k * dt},
+    )
+
+
+def _at_records(fx: np.ndarray, k: int) -> np.ndarray:
+    """The force acting from each recorded sample on (the last one holds)."""
+    rec = fx[:, ::k]
+    return np.hstack([rec, rec[:, -1:]])
+
+
+def _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k, dt):
+    """Zero-order hold: call ``control`` every period, roll the plant in between."""
+    n_ch = W.shape[1]
+    n_steps = fx.shape[1]
+    chunk = rollout.plant_chunk(model, dt, n_ch, k)
+    period = rollout.mapped_accum(chunk, n_sub // k, model, ("pchunk", dt, n_ch, k))
+    _, jump, _ = rollout.plant(model, dt, n_ch)
+    controller.reset(x0)
+    n_rec = n_steps // k
+    X = np.empty((model.nx, n_rec + 1))
+    tau = np.empty((n_rec + 1, model.nu))
+    mon = np.empty((len(rollout.MONITOR_NAMES), n_rec))
+    X[:, 0] = x0
+    infos: list[dict] = []
+    x = x0
+    p = p.copy()
+    for k0 in range(0, n_steps, n_sub):
+        if p[:, k0].any():  # an impulse landing on a sample instant is seen at once
+            x = np.array(jump(x, p[:, k0], W, at)).ravel()
+            p[:, k0] = 0.0
+        cmd = controller.control(k0 * dt, x)
+        u = np.asarray(cmd.u, dtype=float).ravel()
+        infos.append(dict(cmd.info))
+        k1 = min(k0 + n_sub, n_steps)
+        r0, r1 = k0 // k, k1 // k
+        if k1 - k0 == n_sub:
+            seg, m = period(x, u, fx[:, k0:k1], p[:, k0:k1], W, at)
+        else:  # a last, shorter period
+            short = rollout.mapped_accum(chunk, r1 - r0, model, ("pchunk", dt, n_ch, k))
+            seg, m = short(x, u, fx[:, k0:k1], p[:, k0:k1], W, at)
+        seg = np.array(seg)
+        X[:, r0 + 1 : r1 + 1] = seg
+        mon[:, r0:r1] = np.array(m)
+        tau[r0:r1] = u
+        x = seg[:, -1]
+    tau[-1] = tau[-2]
+    keys = sorted({key for d in infos for key in d})
+    per_sample = {key: np.array([d.get(key, np.nan) for d in infos], dtype=float) for key in keys}
+    # Hold each sample's info over its period, so info arrays align with t.
+    idx = np.minimum(np.arange(n_rec + 1) * k // n_sub, len(infos) - 1)
+    info = {key: val[idx] for key, val in per_sample.items()}
+    return X, tau, mon, info
