@@ -5,10 +5,10 @@
 """
 
 from controllers.base import Command, ContinuousController, Law, SampledController
-from controllers.registry import available, make, parameters, register
+from controllers.registry import available, default_model, make, parameters, register
 
 # Importing the modules fills the registry.
-from controllers import lqr, saturation, copr  # noqa: E402,F401  isort: skip
+from controllers import lqr, saturation, copr, tracking  # noqa: E402,F401  isort: skip
 
 __all__ = [
     "Command",
@@ -16,6 +16,7 @@ __all__ = [
     "Law",
     "SampledController",
     "available",
+    "default_model",
     "make",
     "parameters",
     "register",

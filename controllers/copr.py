@@ -133,7 +133,10 @@ class CoPRegulator:
         lo, hi = self.foot_m
         return star, ca.fmin(ca.fmax(star, lo), hi)
 
-    def law(self, x, z) -> Law:
+    def terms(self, x, z) -> dict:
+        """Every term of Fig. 3 at state ``x`` and torque ``z``: tau_d (Eq. 6),
+        CoP* and CoP^d, D, E, F (Eq. 8), u_CoP (Eq. 9), u_posture (Eq. 10) and
+        u (Eq. 7).  Works on CasADi expressions and on numbers alike."""
         q, v = split_state(x, self.model.nq)
         tau = z
         tau_d = self.reference_torque(q, v, x)
@@ -144,9 +147,24 @@ class CoPRegulator:
         u_cop = -E_pinv * (D + self.k_CoP * (cop - cop_d))  # Eq. (9)
         P = ca.DM.eye(self.model.nq) - ca.mtimes(E_pinv, E)  # projector onto null(E)
         u_posture = ca.mtimes(P, ca.mtimes(ca.DM(self.K_tau), tau_d - tau))  # Eq. (10)
-        u = u_cop + u_posture  # Eq. (7)
-        info = {"cop_star_m": star, "cop_des_m": cop_d}
+        return dict(
+            tau=tau,
+            tau_d=tau_d,
+            cop=cop,
+            cop_star=star,
+            cop_des=cop_d,
+            D=D,
+            E=E,
+            F=F,
+            u_cop=u_cop,
+            u_posture=u_posture,
+            u=u_cop + u_posture,  # Eq. (7)
+        )
+
+    def law(self, x, z) -> Law:
+        t = self.terms(x, z)
+        info = {"cop_star_m": t["cop_star"], "cop_des_m": t["cop_des"]}
         for i in range(self.model.nq):
-            info[f"tau_d{i}_Nm"] = tau_d[i]
-            info[f"u{i}_Nmps"] = u[i]
-        return Law(tau=tau, zdot=u, info=info)
+            info[f"tau_d{i}_Nm"] = t["tau_d"][i]
+            info[f"u{i}_Nmps"] = t["u"][i]
+        return Law(tau=z, zdot=t["u"], info=info)

@@ -11,18 +11,33 @@ import inspect
 from collections.abc import Callable
 
 _REGISTRY: dict[str, Callable] = {}
+_DEFAULT_MODEL: dict[str, str] = {}
 
 
-def register(name: str):
-    """Class or function decorator: ``@register("my_lqr")``."""
+def register(name: str, *, default_model: str = "double_pendulum"):
+    """Class or function decorator: ``@register("my_lqr")``.
+
+    ``default_model`` names the ``lab`` model builder (``"double_pendulum"`` or
+    ``"planar_biped"``) the controller is meant for; registry-wide tests and the
+    CLI build that model for it.
+    """
 
     def deco(factory):
         if name in _REGISTRY and _REGISTRY[name] is not factory:
             raise ValueError(f"controller name {name!r} is already registered")
         _REGISTRY[name] = factory
+        _DEFAULT_MODEL[name] = default_model
         return factory
 
     return deco
+
+
+def default_model(name: str):
+    """A fresh instance of the model ``name`` is meant for."""
+    _factory(name)
+    import lab
+
+    return getattr(lab, _DEFAULT_MODEL[name])()
 
 
 def available() -> list[str]:

@@ -28,7 +28,8 @@ from lab.params import check_positive
 
 @dataclass
 class Trajectory:
-    """A simulated trial.  Arrays are indexed by recorded sample ``k`` at ``t[k]``;
+    """A simulated trial.  Arrays are indexed by recorded sample ``k`` at ``t[k]``
+    (the state just after any impulse landing at ``t[k]``);
     ``monitor`` holds per-interval extremes over every simulation step (see
     :meth:`lab.failure.FailureCriteria.evaluate`)."""
 
@@ -154,6 +155,9 @@ def simulate(
         X, mon = roll(xs0, fx, p, W, at)
         X = np.hstack([xs0[:, None], np.array(X)])
         mon = np.array(mon)
+        _, jump, _ = rollout.plant(model, dt, n_ch)
+        for s in np.flatnonzero(p.any(axis=0)[::k]):  # record the state after an impulse
+            X[: model.nx, s] = np.array(jump(X[: model.nx, s], p[:, s * k], W, at)).ravel()
         outputs = rollout.mapped(out_fn, n_rec + 1, controller, ("out", dt, n_ch))
         out = outputs(X, _at_records(fx, k), W, at)
         tau = np.array(out[0]).T
@@ -168,9 +172,13 @@ def simulate(
                 f"period_s = {controller.period_s!r} is not allowed with dt = {dt!r}: the "
                 "control period must be a whole number of simulation steps"
             )
-        k = _record_stride(n_steps, dt, record_dt, n_sub)
+        k_fine = _record_stride(n_steps, dt, record_dt, n_sub)
+        X, tau, mon, info = _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k_fine, dt)
+        k = _record_stride(n_steps, dt, record_dt)
+        if k % k_fine:
+            k = k_fine
+        X, tau, mon, info = _decimate(X, tau, mon, info, k // k_fine)
         n_rec = n_steps // k
-        X, tau, mon, info = _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k, dt)
         _, _, out_fn = rollout.plant(model, dt, n_ch)
         outputs = rollout.mapped(out_fn, n_rec + 1, model, ("pout", dt, n_ch))
         cop, f_n, f_t, com = outputs(X, tau.T, _at_records(fx, k), W, at)
@@ -205,6 +213,16 @@ def simulate(
     )
 
 
+def _decimate(X, tau, mon, info, r: int):
+    """Keep every r-th record; monitors reduce over each group of r intervals."""
+    if r == 1:
+        return X, tau, mon, info
+    groups = mon.reshape(mon.shape[0], -1, r)
+    reduce = [np.min, np.max, np.min, np.max]  # the order of rollout.MONITOR_NAMES
+    mon = np.vstack([f(g, axis=1) for f, g in zip(reduce, groups)])
+    return X[:, ::r], tau[::r], mon, {k: val[::r] for k, val in info.items()}
+
+
 def _at_records(fx: np.ndarray, k: int) -> np.ndarray:
     """The force acting from each recorded sample on (the last one holds)."""
     rec = fx[:, ::k]
@@ -230,6 +248,7 @@ def _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k, dt):
     for k0 in range(0, n_steps, n_sub):
         if p[:, k0].any():  # an impulse landing on a sample instant is seen at once
             x = np.array(jump(x, p[:, k0], W, at)).ravel()
+            X[:, k0 // k] = x
             p[:, k0] = 0.0
         cmd = controller.control(k0 * dt, x)
         u = np.asarray(cmd.u, dtype=float).ravel()
