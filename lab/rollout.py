@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import os
 import shutil
+import tempfile
 import weakref
 
 import casadi as ca
