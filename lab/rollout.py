@@ -23,6 +23,12 @@ import casadi as ca
 
 _CACHE: weakref.WeakKeyDictionary[object, dict] = weakref.WeakKeyDictionary()
 
+# CasADi's shell JIT writes its .c/.o/.so files to a work directory, the current one
+# by default; keep them out of the user's tree.
+_JIT_DIR = os.path.join(tempfile.gettempdir(), "balance-lab-jit")
+os.makedirs(_JIT_DIR, exist_ok=True)
+ca.GlobalOptions.setTempWorkDir(_JIT_DIR + os.sep)
+
 
 @functools.cache
 def jit_enabled() -> bool:
