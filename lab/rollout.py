@@ -13,6 +13,7 @@ Compiled rollouts are cached per controller, so a sweep compiles each once.
 
 from __future__ import annotations
 
+import atexit
 import functools
 import os
 import shutil
@@ -24,9 +25,9 @@ import casadi as ca
 _CACHE: weakref.WeakKeyDictionary[object, dict] = weakref.WeakKeyDictionary()
 
 # CasADi's shell JIT writes its .c/.o/.so files to a work directory, the current one
-# by default; keep them out of the user's tree.
-_JIT_DIR = os.path.join(tempfile.gettempdir(), "balance-lab-jit")
-os.makedirs(_JIT_DIR, exist_ok=True)
+# by default, and leaves some behind: give each process its own, removed at exit.
+_JIT_DIR = tempfile.mkdtemp(prefix="balance-lab-jit-")
+atexit.register(shutil.rmtree, _JIT_DIR, ignore_errors=True)
 ca.GlobalOptions.setTempWorkDir(_JIT_DIR + os.sep)
 
 
