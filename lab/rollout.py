@@ -13,7 +13,6 @@ Compiled rollouts are cached per controller, so a sweep compiles each once.
 
 from __future__ import annotations
 
-import atexit
 import functools
 import os
 import shutil
@@ -25,9 +24,10 @@ import casadi as ca
 _CACHE: weakref.WeakKeyDictionary[object, dict] = weakref.WeakKeyDictionary()
 
 # CasADi's shell JIT writes its .c/.o/.so files to a work directory, the current one
-# by default, and leaves some behind: give each process its own, removed at exit.
-_JIT_DIR = tempfile.mkdtemp(prefix="balance-lab-jit-")
-atexit.register(shutil.rmtree, _JIT_DIR, ignore_errors=True)
+# by default (it removes them when the Functions are destroyed; a killed process
+# leaves them behind): keep them out of the user's tree.
+_JIT_DIR = os.path.join(tempfile.gettempdir(), "balance-lab-jit")
+os.makedirs(_JIT_DIR, exist_ok=True)
 ca.GlobalOptions.setTempWorkDir(_JIT_DIR + os.sep)
 
 
