@@ -83,9 +83,9 @@ def bench_controllers(repeats: int = 3) -> list[str]:
     """Per-step cost of every sampled controller over a closed-loop run."""
     import controllers
 
-    model = double_pendulum()
     lines = ["per-sample controller cost over a closed-loop 17 Ns trial (solve_us from info)"]
     for name in controllers.available():
+        model = controllers.default_model(name)
         ctrl = controllers.make(name, model)
         if ctrl.kind != "sampled":
             lines.append(f"{name:<44} continuous: compiled into the rollout, no per-step cost")
