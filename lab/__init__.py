@@ -2,11 +2,15 @@
 
 from lab.disturbances import Impulse, Push
 from lab.failure import FailureCriteria
+from lab.imperfections import Actuation, Sensing, perturbed
 from lab.models import Model, build_model, double_pendulum, planar_biped
 from lab.params import ChainParams, Link
 from lab.simulate import Trajectory, simulate
 
 __all__ = [
+    "Actuation",
+    "Sensing",
+    "perturbed",
     "ChainParams",
     "FailureCriteria",
     "Impulse",

@@ -51,6 +51,20 @@ def compile_function(name, inputs, outputs, in_names, out_names) -> ca.Function:
     return ca.Function(name, inputs, outputs, in_names, out_names, opts)
 
 
+class _Pair:
+    """Cache owner for one (controller, plant) pair: the closed loop depends on both."""
+
+
+_PAIRS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def owner(controller, plant):
+    """The cache owner of ``controller`` closed around ``plant`` (which may differ from
+    the model the controller was designed on); it lives as long as both do."""
+    by_plant = _PAIRS.setdefault(controller, weakref.WeakKeyDictionary())
+    return by_plant.setdefault(plant, _Pair())
+
+
 def _cached(owner, key, build):
     store = _CACHE.setdefault(owner, {})
     if key not in store:
@@ -150,25 +164,25 @@ def _chunked(step, nx, n_ch, k, extra_in):
     return ca.Function("chunk", ins, [X[:, -1], _reduce_monitor(m)], names, ["x_end", "monitor"])
 
 
-def continuous(controller, record_every: int, dt: float, n_ch: int):
+def continuous(controller, plant, record_every: int, dt: float, n_ch: int):
     """(chunk, outputs, info_names) for a continuous controller.
 
     ``chunk(x, fx, p, W, at) -> x_end, monitor`` advances ``record_every`` steps; map it
     with ``mapaccum`` over a trial.  ``outputs(x, fx, W, at) -> tau, cop, f_normal,
     f_tangent, com, info...`` evaluates a recorded sample.
     """
-    step, out_fn, info_names = _continuous_parts(controller, dt, n_ch)
-    nx = controller.model.nx + controller.nz
+    step, out_fn, info_names = _continuous_parts(controller, plant, dt, n_ch)
+    nx = plant.nx + controller.nz
     chunk = _cached(
-        controller,
+        owner(controller, plant),
         ("chunk", dt, n_ch, record_every),
         lambda: _chunked(step, nx, n_ch, record_every, []),
     )
     return chunk, out_fn, info_names
 
 
-def _continuous_parts(controller, dt: float, n_ch: int):
-    model = controller.model
+def _continuous_parts(controller, plant, dt: float, n_ch: int):
+    model = plant
 
     def build():
         s = _symbols(model, n_ch, controller.nz)
@@ -198,12 +212,13 @@ def _continuous_parts(controller, dt: float, n_ch: int):
         )
         return step, out_fn, info_names
 
-    return _cached(controller, ("continuous", dt, n_ch), build)
+    return _cached(owner(controller, plant), ("continuous", dt, n_ch), build)
 
 
 def step_function(controller, dt: float, n_ch: int):
-    """The compiled single closed-loop step (for benchmarks and debugging)."""
-    return _continuous_parts(controller, dt, n_ch)[0]
+    """The compiled single closed-loop step on the controller's own model (for
+    benchmarks and debugging)."""
+    return _continuous_parts(controller, controller.model, dt, n_ch)[0]
 
 
 def plant(model, dt: float, n_ch: int):
@@ -261,3 +276,75 @@ def mapped_accum(fn, n: int, owner, key):
 def mapped(fn, n: int, owner, key):
     """``fn.map(n)``, cached."""
     return _cached(owner, ("map", key, n), lambda: fn.map(n))
+
+
+def measured(model, controller, dt: float, n_ch: int, lagged: bool):
+    """(step, outputs, info_names) for the imperfect path (:mod:`lab.imperfections`).
+
+    The state is ``[q; v; z; tau_a]``: the plant, the controller's own state (continuous
+    controllers) and, when ``lagged``, the actuator's torque.  The controller sees the
+    held measurement ``y``; a sampled controller's command ``u`` is an input.  The
+    command is clamped to ``lim``; with a lag, ``dtau_a/dt = clip((sat(u) - tau_a) /
+    lag_s, -rate, rate)``.  ``act = [lim; rate; 1 / lag_s]`` is an input, so a sweep
+    over limits compiles once.
+
+    ``step(x, y, u, act, fx, p, W, at) -> x_next, monitor``;
+    ``outputs(x, y, u, act, fx, W, at) -> tau, cop, f_normal, f_tangent, com, info...``.
+    """
+    continuous = controller is not None
+    nz = controller.nz if continuous else 0
+    n, nu = model.nq, model.nu
+    n_act = nu if lagged else 0
+
+    def build():
+        s = _symbols(model, n_ch, nz + n_act)
+        y = ca.SX.sym("y", 2 * n)
+        u = ca.SX.sym("u", nu)
+        act = ca.SX.sym("act", 2 * nu + 1)
+        lim, rate, inv_lag = act[:nu], act[nu : 2 * nu], act[2 * nu]
+
+        def command(xx):
+            if continuous:
+                law = controller.law(y, xx[2 * n : 2 * n + nz])
+                return law.tau, law.zdot, law.info
+            return u, ca.DM.zeros(0, 1), {}
+
+        def torque_and_zdot(xx):
+            tau_cmd, zdot, _ = command(xx)
+            sat = ca.fmin(ca.fmax(tau_cmd, -lim), lim)
+            if not n_act:
+                return sat, zdot
+            tau_a = xx[2 * n + nz :]
+            rate_a = ca.fmin(ca.fmax((sat - tau_a) * inv_lag, -rate), rate)
+            return tau_a, ca.vertcat(zdot, rate_a)
+
+        x_next, mon = _step_expr(model, s, dt, torque_and_zdot)
+        step = compile_function(
+            "measured_step",
+            [s["x"], y, u, act, s["fx"], s["p"], s["W"], s["at"]],
+            [x_next, mon],
+            ["x", "y", "u", "act", "fx", "p", "W", "at"],
+            ["x_next", "monitor"],
+        )
+        tau, _ = torque_and_zdot(s["x"])
+        info = command(s["x"])[2]
+        info_names = sorted(info)
+        out_fn = compile_function(
+            "measured_outputs",
+            [s["x"], y, u, act, s["fx"], s["W"], s["at"]],
+            [tau] + _outputs_expr(model, s, tau) + [info[k] for k in info_names],
+            ["x", "y", "u", "act", "fx", "W", "at"],
+            ["tau"] + OUTPUT_NAMES + [f"info_{k}" for k in info_names],
+        )
+        return step, out_fn, info_names
+
+    return _cached(
+        owner(controller, model) if continuous else model, ("measured", dt, n_ch, lagged), build
+    )
+
+
+def measured_chunk(step, nx: int, n_ch: int, k: int, owner, key):
+    """``chunk(x, y, u, act, fx, p, W, at) -> x_end, monitor`` over ``k`` steps."""
+    return _cached(
+        owner, ("mchunk", key, k), lambda: _chunked(step, nx, n_ch, k, ["y", "u", "act"])
+    )

@@ -14,7 +14,7 @@ Failure detection runs vectorised over the finished trajectory (:mod:`lab.failur
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -23,6 +23,7 @@ import pandas as pd
 from lab import rollout
 from lab.disturbances import Impulse, Push
 from lab.failure import FailureCriteria
+from lab.imperfections import Actuation, Measurement, Sensing
 from lab.params import check_positive
 
 
@@ -113,6 +114,8 @@ def simulate(
     x0=None,
     criteria: FailureCriteria | None = None,
     record_dt: float = 1e-3,
+    sensing: Sensing | None = None,
+    actuation: Actuation | None = None,
 ) -> Trajectory:
     """Simulate ``controller`` on ``model`` from ``x0`` (default upright rest) under
     ``disturbance`` (an :class:`Impulse`, a :class:`Push`, a list of them, or None).
@@ -121,6 +124,11 @@ def simulate(
     trajectory is recorded every ``record_dt`` [s] (rounded to whole steps); failure
     detection still sees every step, through per-interval extremes of the CoP, the
     normal force and the friction ratio.
+
+    ``sensing`` (noise, delay, finite-difference rates) and ``actuation`` (torque and
+    rate limits, actuator lag, a control period for continuous controllers) make the
+    trial imperfect (:mod:`lab.imperfections`); left at None, or ideal, the trial runs
+    exactly as without them.
     """
     check_positive("t_final", t_final)
     check_positive("dt", dt)
@@ -145,11 +153,24 @@ def simulate(
     n_ch = W.shape[1]
 
     kind = getattr(controller, "kind", None)
-    if kind == "continuous":
+    if kind not in ("continuous", "sampled"):
+        raise ValueError(
+            f"controller = {controller!r} is not allowed: its kind must be 'continuous' or "
+            "'sampled' (see controllers.base)"
+        )
+    sensing = sensing or Sensing()
+    actuation = actuation or Actuation()
+    if not (sensing.ideal and actuation.ideal):
+        t, X, tau, mon, info, k = _run_imperfect(
+            model, controller, x0, fx, p, W, at, dt, record_dt, sensing, actuation
+        )
+        cop, f_n, f_t, com = info.pop("_cop"), info.pop("_fn"), info.pop("_ft"), info.pop("_com")
+    elif kind == "continuous":
         k = _record_stride(n_steps, dt, record_dt)
         n_rec = n_steps // k
-        chunk, out_fn, info_names = rollout.continuous(controller, k, dt, n_ch)
-        roll = rollout.mapped_accum(chunk, n_rec, controller, ("chunk", dt, n_ch, k))
+        pair = rollout.owner(controller, model)
+        chunk, out_fn, info_names = rollout.continuous(controller, model, k, dt, n_ch)
+        roll = rollout.mapped_accum(chunk, n_rec, pair, ("chunk", dt, n_ch, k))
         z0 = np.asarray(controller.initial_state(x0), dtype=float).ravel()
         xs0 = np.concatenate([x0, z0])
         X, mon = roll(xs0, fx, p, W, at)
@@ -158,7 +179,7 @@ def simulate(
         _, jump, _ = rollout.plant(model, dt, n_ch)
         for s in np.flatnonzero(p.any(axis=0)[::k]):  # record the state after an impulse
             X[: model.nx, s] = np.array(jump(X[: model.nx, s], p[:, s * k], W, at)).ravel()
-        outputs = rollout.mapped(out_fn, n_rec + 1, controller, ("out", dt, n_ch))
+        outputs = rollout.mapped(out_fn, n_rec + 1, pair, ("out", dt, n_ch))
         out = outputs(X, _at_records(fx, k), W, at)
         tau = np.array(out[0]).T
         info = {k_: np.array(o).ravel() for k_, o in zip(info_names, out[5:])}
@@ -184,13 +205,8 @@ def simulate(
         cop, f_n, f_t, com = outputs(X, tau.T, _at_records(fx, k), W, at)
         cop, f_n, f_t = (np.array(o).ravel() for o in (cop, f_n, f_t))
         com = np.array(com).T
-    else:
-        raise ValueError(
-            f"controller = {controller!r} is not allowed: its kind must be 'continuous' or "
-            "'sampled' (see controllers.base)"
-        )
 
-    t = np.arange(n_rec + 1) * (k * dt)
+    t = np.arange(X.shape[1]) * (k * dt)
     nq = model.nq
     q, v = X[:nq].T, X[nq : 2 * nq].T
     monitor = dict(zip(rollout.MONITOR_NAMES, mon))
@@ -209,7 +225,13 @@ def simulate(
         failure_time=t_fail,
         failure_detail=detail,
         monitor=monitor,
-        meta={"dt": dt, "t_final": t_final, "record_dt": k * dt},
+        meta={
+            "dt": dt,
+            "t_final": t_final,
+            "record_dt": k * dt,
+            "sensing": asdict(sensing),
+            "actuation": asdict(actuation),
+        },
     )
 
 
@@ -272,3 +294,101 @@ def _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k, dt):
     idx = np.minimum(np.arange(n_rec + 1) * k // n_sub, len(infos) - 1)
     info = {key: val[idx] for key, val in per_sample.items()}
     return X, tau, mon, info
+
+
+def _run_imperfect(model, controller, x0, fx, p, W, at, dt, record_dt, sensing, actuation):
+    """Sampled measurement, imperfect sensing and actuation (:mod:`lab.imperfections`).
+
+    Every control period the controller sees ``Measurement.observe(x)``; continuous
+    controllers keep integrating their own state with the plant, the measurement held.
+    The actuator starts at the static torque holding ``x0`` (the robot stood still).
+    """
+    continuous = controller.kind == "continuous"
+    if continuous:
+        period = actuation.control_period_s or 1e-3
+    else:
+        period = controller.period_s
+        if actuation.control_period_s not in (None, period):
+            raise ValueError(
+                f"control_period_s = {actuation.control_period_s!r} is not allowed for a "
+                f"sampled controller with period_s = {period!r}: leave it None"
+            )
+    n_steps = fx.shape[1]
+    n_sub = int(round(period / dt))
+    if n_sub < 1 or not math.isclose(n_sub * dt, period, rel_tol=1e-9):
+        raise ValueError(
+            f"control period {period!r} s is not allowed with dt = {dt!r}: it must be a "
+            "whole number of simulation steps"
+        )
+    n_ch = W.shape[1]
+    limits = actuation.limits(model.nu)
+    lagged = actuation.lag_s > 0
+    act = np.concatenate([*limits, [1.0 / actuation.lag_s if lagged else 0.0]])
+    step, out_fn, info_names = rollout.measured(
+        model, controller if continuous else None, dt, n_ch, lagged
+    )
+    k = _record_stride(n_steps, dt, record_dt, n_sub)
+    owner = rollout.owner(controller, model) if continuous else model
+    key = ("measured", dt, n_ch, lagged)
+    nz = controller.nz if continuous else 0
+    n_act = model.nu if lagged else 0
+    nxs = model.nx + nz + n_act
+    chunk = rollout.measured_chunk(step, nxs, n_ch, k, owner, key)
+    meas = Measurement(sensing, model.nq, period, x_before=x0)
+    _, jump, _ = rollout.plant(model, dt, n_ch)
+
+    # the robot stood still at x0 before the trial: controller and actuator start there
+    z0 = np.asarray(controller.initial_state(x0), float).ravel() if continuous else np.zeros(0)
+    hold = np.clip(model.bias(x0[: model.nq], np.zeros(model.nq)), -limits[0], limits[0])
+    xs = np.concatenate([x0, z0, hold if n_act else np.zeros(0)])
+    if not continuous:
+        controller.reset(x0)
+    n_rec = n_steps // k
+    X = np.empty((nxs, n_rec + 1))
+    Y = np.empty((model.nx, n_rec + 1))
+    U = np.zeros((model.nu, n_rec + 1))
+    mon = np.empty((len(rollout.MONITOR_NAMES), n_rec))
+    X[:, 0] = xs
+    infos: list[dict] = []
+    p = p.copy()
+    for k0 in range(0, n_steps, n_sub):
+        if p[:, k0].any():
+            xs[: model.nx] = np.array(jump(xs[: model.nx], p[:, k0], W, at)).ravel()
+            X[:, k0 // k] = xs
+            p[:, k0] = 0.0
+        y = meas.observe(xs[: model.nx])
+        u = np.zeros(model.nu)
+        if not continuous:
+            cmd = controller.control(k0 * dt, y)
+            u = np.asarray(cmd.u, dtype=float).ravel()
+            infos.append(dict(cmd.info))
+        k1 = min(k0 + n_sub, n_steps)
+        r0, r1 = k0 // k, k1 // k
+        roll = rollout.mapped_accum(chunk, r1 - r0, owner, ("mchunk", key, k))
+        seg, m = roll(xs, y, u, act, fx[:, k0:k1], p[:, k0:k1], W, at)
+        seg = np.array(seg)
+        X[:, r0 + 1 : r1 + 1] = seg
+        Y[:, r0 : r1 + 1] = y[:, None]
+        U[:, r0 : r1 + 1] = u[:, None]
+        mon[:, r0:r1] = np.array(m)
+        xs = seg[:, -1]
+
+    r = 1
+    k_out = _record_stride(n_steps, dt, record_dt)
+    if k_out % k == 0:
+        r = k_out // k
+    outputs = rollout.mapped(out_fn, n_rec + 1, owner, ("mout", key))
+    out = outputs(X, Y, U, act, _at_records(fx, k), W, at)
+    info = {name: np.array(o).ravel() for name, o in zip(info_names, out[5:])}
+    if infos:
+        keys = sorted({key_ for d in infos for key_ in d})
+        idx = np.minimum(np.arange(n_rec + 1) * k // n_sub, len(infos) - 1)
+        for key_ in keys:
+            info[key_] = np.array([d.get(key_, np.nan) for d in infos], dtype=float)[idx]
+    for i in range(model.nx):
+        info[f"y{i}"] = Y[i]
+    info["_cop"], info["_fn"], info["_ft"] = (np.array(o).ravel() for o in out[1:4])
+    info["_com"] = np.array(out[4]).T
+    tau = np.array(out[0]).T
+    X, tau, mon, info = _decimate(X, tau, mon, info, r)
+    return None, X, tau, mon, info, k * r
