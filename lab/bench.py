@@ -98,10 +98,35 @@ def bench_controllers(repeats: int = 3) -> list[str]:
     return lines
 
 
+def bench_clqr_backends(repeats: int = 3, impulse_Ns: float = 17.0) -> list[str]:
+    """Per-sample QP solve time of ``clqr``'s three back-ends side by side, each over
+    ``repeats`` closed-loop trials of an ``impulse_Ns`` push (Fig. 9), 1.0 s lookahead."""
+    import controllers
+
+    model = double_pendulum()
+    lines = [
+        f"clqr per-sample solve time (info solve_us), 1.0 s lookahead, closed-loop "
+        f"{impulse_Ns:g} Ns trial x {repeats}"
+    ]
+    for backend in ("osqp", "cvxpy-osqp", "cvxpy-clarabel"):
+        ctrl = controllers.make("clqr", model, backend=backend)
+        us, fallbacks = [], 0
+        for _ in range(repeats):
+            # recorded once per control period; the last record repeats the last sample
+            traj = simulate(model, ctrl, Impulse(impulse_Ns), record_dt=ctrl.period_s)
+            us.extend(traj.info["solve_us"][:-1])
+            fallbacks += int(traj.info["fallback"][:-1].sum())
+        name = f"clqr[{backend}] ({fallbacks} fallbacks)"
+        lines.append(summary(name, list(np.asarray(us) * 1e-6), 1e-6, "us"))
+    return lines
+
+
 def main(repeats: int = 7) -> None:
     jit = "on" if rollout.jit_enabled() else "off"
     print(f"JIT: {jit} (BALANCE_LAB_JIT=0 to compare with CasADi's virtual machine)")
     for line in bench_simulator(repeats):
         print(line)
     for line in bench_controllers():
+        print(line)
+    for line in bench_clqr_backends():
         print(line)
