@@ -5,7 +5,9 @@ from lab.failure import FailureCriteria
 from lab.imperfections import Actuation, Sensing, perturbed
 from lab.models import Model, build_model, double_pendulum, planar_biped
 from lab.params import ChainParams, Link
+from lab.runner import run_studies, run_study
 from lab.simulate import Trajectory, simulate
+from lab.store import read_cases
 
 __all__ = [
     "Actuation",
@@ -21,5 +23,8 @@ __all__ = [
     "build_model",
     "double_pendulum",
     "planar_biped",
+    "read_cases",
+    "run_studies",
+    "run_study",
     "simulate",
 ]

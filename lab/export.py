@@ -1,0 +1,199 @@
+"""Writing a study's results: ``<out>/<study>/`` holds
+
+* ``table.csv``: the tidy table, floats in shortest round-trip form (bit-for-bit
+  comparable between runs);
+* ``table.md``: the same table in Markdown (numbers to 6 significant digits), with
+  the table's notes below it;
+* ``table.tex``: the same in LaTeX (booktabs), on request (``[output] latex = true``
+  or ``balance-lab run --latex``);
+* ``manifest.json``: the resolved study, package versions, git commit, the code
+  fingerprint of the cases, the executor, case counts and wall time;
+* ``trajectories/*.csv``: time series of the trials, when the study keeps them;
+* ``*.png``: the study's plots (:mod:`lab.plots`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+
+from lab.runner import ROOT, TIMING_COLUMNS, package_versions
+
+MANIFEST_PACKAGES = (
+    "balance-lab",
+    "casadi",
+    "numpy",
+    "scipy",
+    "pandas",
+    "control",
+    "cvxpy",
+    "osqp",
+    "clarabel",
+    "matplotlib",
+    "tqdm",
+    "tabulate",
+    "dask",
+    "distributed",
+)
+
+
+def git_state(root: Path = ROOT) -> dict:
+    """``{"commit": sha or None, "dirty": [changed paths]}`` of the lab's repository."""
+    try:
+        sha = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+        status = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.splitlines()
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": []}
+    return {"commit": sha, "dirty": [line[3:] for line in status]}
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return "" if math.isnan(v) else f"{v:.6g}"
+    return v
+
+
+def to_markdown(table: pd.DataFrame) -> str:
+    shown = table.map(_fmt)
+    text = shown.to_markdown(index=False, disable_numparse=True)
+    notes = table.attrs.get("notes") or []
+    if notes:
+        text += "\n\n" + "\n".join(f"Note: {n}" for n in notes)
+    return text + "\n"
+
+
+def to_latex(table: pd.DataFrame) -> str:
+    from tabulate import tabulate
+
+    shown = table.drop(columns=[c for c in ("case_key", "failure_detail") if c in table])
+    shown = shown.map(_fmt)
+    return (
+        tabulate(
+            shown.values.tolist(),
+            headers=list(shown.columns),
+            tablefmt="latex_booktabs",
+            disable_numparse=True,
+        )
+        + "\n"
+    )
+
+
+def write_study(study, table: pd.DataFrame, folder: Path, stats, store, latex=None) -> Path:
+    """Write the table, its notes, the manifest, trajectories and plots of ``study``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    table.to_csv(folder / "table.csv", index=False)
+    (folder / "table.md").write_text(to_markdown(table))
+    want_latex = study.output.latex if latex is None else latex
+    if want_latex:
+        (folder / "table.tex").write_text(to_latex(table))
+    files = ["table.csv", "table.md"] + (["table.tex"] if want_latex else [])
+    if study.output.trajectories:
+        files += write_trajectories(table, folder / "trajectories", store)
+    from lab import plots
+
+    files += [p.name for p in plots.make_plots(study, table, store, folder)]
+    manifest = {
+        "study": study.name,
+        "title": study.title,
+        "study_file": study.path,
+        "resolved_study": study.as_dict(),
+        "written_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "git": git_state(),
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "packages": package_versions(MANIFEST_PACKAGES),
+        "code_fingerprint": stats.fingerprint,
+        "executor": stats.executor,
+        "store": stats.store,
+        "session": {
+            "wall_s": round(stats.wall_s, 3),
+            "cases_computed": stats.computed,
+            "cases_from_store": stats.from_store,
+            "case_errors": stats.errors,
+            "note": "one session may run several studies together; these counts and the "
+            "wall time are the session's",
+        },
+        "rows": len(table),
+        "columns": list(table.columns),
+        "timing_columns": [c for c in TIMING_COLUMNS if c in table],
+        "notes": list(table.attrs.get("notes") or []),
+        "files": files,
+    }
+    (folder / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str) + "\n")
+    return folder
+
+
+def _slug(*parts) -> str:
+    text = "_".join(str(p) for p in parts)
+    return "".join(ch if ch.isalnum() or ch in "-.=" else "_" for ch in text)
+
+
+def write_trajectories(table: pd.DataFrame, folder: Path, store) -> list[str]:
+    """One CSV per trial that kept its time series."""
+    out = []
+    for _, row in table.iterrows():
+        key = row.get("case_key")
+        if not key:
+            continue
+        frame = store.trajectory(key)
+        if frame is None:
+            continue
+        folder.mkdir(parents=True, exist_ok=True)
+        name = _slug(row["controller"], row["variant"], f"{row['impulse_Ns']:g}Ns") + ".csv"
+        frame.to_csv(folder / name, index=False)
+        out.append(f"trajectories/{name}")
+    return out
+
+
+def summary(table: pd.DataFrame, max_rows: int = 12) -> pd.DataFrame:
+    """A short view of a study table for the terminal."""
+    if "max_impulse_Ns" in table:
+        cols = [
+            "controller",
+            "variant",
+            "max_impulse_Ns",
+            "paper_max_impulse_Ns",
+            "first_failure",
+            "monotone",
+        ]
+        if table["bound_Ns"].notna().any():
+            cols += ["bound_Ns", "fraction_of_bound"]
+        return table[cols]
+    if len(table) <= max_rows:
+        cols = ["controller", "variant", "impulse_Ns", "survived", "failure", "max_cop_m"]
+        return table[[c for c in cols if c in table]]
+    rows = []
+    for (c, v), g in table.groupby(["controller", "variant"], sort=False):
+        ok = g[g["survived"] == True]  # noqa: E712 - survived may hold NaN for errors
+        bad = g[g["survived"] != True]  # noqa: E712
+        rows.append(
+            {
+                "controller": c,
+                "variant": v,
+                "cases": len(g),
+                "survived": len(ok),
+                "largest_survived_Ns": ok["impulse_Ns"].max() if len(ok) else math.nan,
+                "smallest_failed_Ns": bad["impulse_Ns"].min() if len(bad) else math.nan,
+            }
+        )
+    return pd.DataFrame(rows)

@@ -1,0 +1,138 @@
+"""Per-trajectory metrics: the numbers a study table reports for one trial.
+
+Every metric is a plain float (or bool / str) with its unit in its name, so that a
+row of metrics is JSON and a column of a tidy table.  A metric that does not apply
+is NaN (``solve_us_*`` for a continuous controller, ``settle_time_s`` for a trial
+that never settles).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from lab.failure import FailureCriteria
+
+
+def _f(x) -> float:
+    x = float(x)
+    return x if math.isfinite(x) else math.nan
+
+
+def peak_abs(a: np.ndarray) -> float:
+    """max |a|, NaN if ``a`` is empty or holds a non-finite value."""
+    a = np.asarray(a, dtype=float)
+    if a.size == 0 or not np.isfinite(a).all():
+        return math.nan
+    return float(np.abs(a).max())
+
+
+def settle_time(t, q, v, angle_rad: float, rate_rads: float) -> float:
+    """[s] the earliest time from which every angle stays within ``angle_rad`` and
+    every rate within ``rate_rads`` of upright rest until the end; NaN if the last
+    sample is not at rest."""
+    t, q, v = np.asarray(t), np.asarray(q), np.asarray(v)
+    inside = (np.abs(q) <= angle_rad).all(axis=1) & (np.abs(v) <= rate_rads).all(axis=1)
+    if inside.size == 0 or not inside[-1]:
+        return math.nan
+    outside = np.flatnonzero(~inside)
+    return float(t[0]) if outside.size == 0 else float(t[outside[-1] + 1])
+
+
+def torque_rate_peaks(t, tau, period_s: float | None = None) -> np.ndarray:
+    """[N m/s] per joint: peak |d tau / dt|.
+
+    For a continuous controller, finite differences of the recorded torque.  For a
+    sampled controller (zero-order hold, ``period_s`` given) the torque is a
+    staircase; its rate is taken as the jump between consecutive control samples
+    over the control period."""
+    t, tau = np.asarray(t, dtype=float), np.asarray(tau, dtype=float)
+    if len(t) < 2:
+        return np.full(tau.shape[1], math.nan)
+    if period_s:
+        rec = t[1] - t[0]
+        stride = max(1, int(round(period_s / rec)))
+        samples = tau[::stride]
+        if len(samples) < 2:
+            return np.full(tau.shape[1], math.nan)
+        rate = np.diff(samples, axis=0) / period_s
+    else:
+        rate = np.diff(tau, axis=0) / np.diff(t)[:, None]
+    return np.array([peak_abs(rate[:, i]) for i in range(tau.shape[1])])
+
+
+def trajectory_metrics(
+    traj, criteria: FailureCriteria | None = None, period_s: float | None = None
+) -> dict:
+    """The row of metrics of one :class:`lab.Trajectory`.
+
+    ``criteria`` supplies the rest thresholds of ``settle_time_s``; ``period_s`` is
+    the control period of a sampled controller (see :func:`torque_rate_peaks`)."""
+    criteria = criteria or FailureCriteria()
+    t, q, v, tau = traj.t, traj.q, traj.v, traj.tau
+    mon = traj.monitor or {}
+    if "cop_min" in mon and "cop_max" in mon:
+        # Per-step extremes: the simulator checks every step, so the peak does too.
+        max_cop = peak_abs(np.concatenate([mon["cop_min"], mon["cop_max"]]))
+    else:
+        max_cop = peak_abs(traj.cop)
+    min_normal = (
+        _f(np.min(mon["f_normal_min"])) if "f_normal_min" in mon else _f(np.min(traj.f_normal))
+    )
+    out: dict = {
+        "survived": bool(traj.recovered),
+        "failure": traj.failure or "",
+        "failure_time_s": _f(traj.failure_time) if traj.failure_time is not None else math.nan,
+        "failure_detail": traj.failure_detail or "",
+        "max_cop_m": max_cop,
+        "min_normal_N": min_normal,
+    }
+    nq = q.shape[1]
+    for i in range(nq):
+        out[f"max_q{i}_rad"] = peak_abs(q[:, i])
+    for i in range(nq):
+        out[f"max_tau{i}_Nm"] = peak_abs(tau[:, i])
+    for i, r in enumerate(torque_rate_peaks(t, tau, period_s)):
+        out[f"max_dtau{i}_Nmps"] = _f(r)
+    out["settle_time_s"] = settle_time(t, q, v, criteria.rest_angle_rad, criteria.rest_rate_rads)
+    # Control effort: integral of sum_i tau_i^2 over the trial (trapezoid) [N^2 m^2 s].
+    sq = (np.asarray(tau, dtype=float) ** 2).sum(axis=1)
+    out["effort_N2m2s"] = _f(np.sum(0.5 * (sq[1:] + sq[:-1]) * np.diff(t))) if len(t) > 1 else 0.0
+    out.update(solver_stats(traj.info, t, period_s))
+    return out
+
+
+def solver_stats(info: dict, t, period_s: float | None) -> dict:
+    """``solve_us_p50/p95/max`` over the control samples, and the counts of samples
+    whose solve failed (``solver_fail_count``) or fell back (``fallback_count``).
+    NaN where the controller reports no solve time."""
+    out = {
+        "solve_us_p50": math.nan,
+        "solve_us_p95": math.nan,
+        "solve_us_max": math.nan,
+        "solver_fail_count": math.nan,
+        "fallback_count": math.nan,
+    }
+    if "solve_us" not in info:
+        return out
+    us = np.asarray(info["solve_us"], dtype=float)
+    # The simulator holds each sample's info over its period; take one value per sample.
+    if period_s and len(t) > 1:
+        stride = max(1, int(round(period_s / (t[1] - t[0]))))
+        pick = slice(None, -1 if len(us) > stride else None, stride)
+    else:
+        pick = slice(None)
+    us = us[pick]
+    us = us[np.isfinite(us)]
+    if us.size:
+        out["solve_us_p50"] = float(np.percentile(us, 50))
+        out["solve_us_p95"] = float(np.percentile(us, 95))
+        out["solve_us_max"] = float(us.max())
+    if "solver_ok" in info:
+        ok = np.asarray(info["solver_ok"], dtype=float)[pick]
+        out["solver_fail_count"] = float(np.sum(ok == 0))
+    if "fallback" in info:
+        fb = np.asarray(info["fallback"], dtype=float)[pick]
+        out["fallback_count"] = float(np.sum(fb != 0))
+    return out

@@ -1,0 +1,209 @@
+"""Plots of study tables (matplotlib, Agg backend, PNG): look-alikes of the paper's
+Figs. 5, 6 and 9, and a sweep view.
+
+* ``bars`` (Fig. 6): the largest survivable impulse per controller, the paper's
+  stated numbers marked beside our bars, "bar chart only" where the paper gives no
+  number, and the physical bound as a line when the table has it.
+* ``response`` (Fig. 5): angles, torques, CoP and normal force of each trial.
+* ``compare`` (Fig. 9): the trials at one impulse overlaid, one colour per controller.
+* ``sweep``: peak |CoP| against the impulse, failures marked.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+
+def _survived(v) -> bool:
+    return isinstance(v, (bool, np.bool_)) and bool(v)
+
+
+def _label(row) -> str:
+    return (
+        row["controller"]
+        if row["variant"] == "default"
+        else f"{row['controller']}\n{row['variant']}"
+    )
+
+
+def plot_bars(table: pd.DataFrame, path: Path, title: str = "") -> Path:
+    """Fig. 6 look-alike."""
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(table) + 2), 4.2))
+    x = np.arange(len(table))
+    ours = table["max_impulse_Ns"].to_numpy(dtype=float)
+    ax.bar(x, ours, width=0.55, color="#4c72b0", label="this lab")
+    for i, v in enumerate(ours):
+        if math.isfinite(v):
+            ax.text(i, v + 0.3, f"{v:.1f}", ha="center", va="bottom", fontsize=8)
+    paper = table["paper_max_impulse_Ns"].to_numpy(dtype=float)
+    have = np.isfinite(paper)
+    if have.any():
+        ax.scatter(
+            x[have] + 0.33,
+            paper[have],
+            marker="D",
+            color="#c44e52",
+            zorder=3,
+            label="paper (stated in text)",
+        )
+        for i in np.flatnonzero(have):
+            ax.text(i + 0.42, paper[i], f"{paper[i]:g}", color="#c44e52", va="center", fontsize=8)
+    for i, note in enumerate(table["paper_note"]):
+        if not have[i] and "bar chart" in str(note):
+            ax.text(
+                i,
+                0.5,
+                "paper: bar\nchart only",
+                ha="center",
+                va="bottom",
+                fontsize=7,
+                color="white",
+            )
+    bound = table["bound_Ns"].dropna().unique() if "bound_Ns" in table else []
+    for b in bound:
+        ax.axhline(b, color="k", ls="--", lw=1, label=f"physical bound {b:.1f} N s")
+    ax.set_xticks(x, [_label(r) for _, r in table.iterrows()], fontsize=8)
+    ax.set_ylabel("largest survivable impulse [N s]")
+    ax.set_title(title or "Maximum push before foot rotation / falling", fontsize=10)
+    ax.legend(fontsize=8, loc="upper left")
+    top = np.nanmax(np.concatenate([ours, paper, np.asarray(bound, dtype=float), [1.0]]))
+    ax.set_ylim(0, 1.15 * top)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _series(frame: pd.DataFrame, prefix: str, suffix: str) -> list[str]:
+    return sorted(
+        (c for c in frame.columns if c.startswith(prefix) and c.endswith(suffix)),
+        key=lambda c: int(c[len(prefix) : -len(suffix)]),
+    )
+
+
+def _joint_name(i: int, n: int) -> str:
+    return {0: "ankle", 1: "hip" if n == 2 else "knee", 2: "hip"}.get(i, f"joint {i}")
+
+
+def plot_response(frame: pd.DataFrame, path: Path, title: str, foot=(-0.1, 0.1)) -> Path:
+    """Fig. 5 look-alike: angles, torques, CoP, normal force of one trial."""
+    t = frame["t_s"]
+    fig, axes = plt.subplots(4, 1, figsize=(6.0, 7.5), sharex=True)
+    qs = _series(frame, "q", "_rad")
+    for i, c in enumerate(qs):
+        axes[0].plot(t, frame[c], label=_joint_name(i, len(qs)))
+    axes[0].set_ylabel("angle [rad]")
+    for i, c in enumerate(_series(frame, "tau", "_Nm")):
+        axes[1].plot(t, frame[c], label=_joint_name(i, len(qs)))
+    axes[1].set_ylabel("torque [N m]")
+    axes[2].plot(t, frame["cop_m"], color="k")
+    for f in foot:
+        axes[2].axhline(f, color="r", ls="--", lw=0.8)
+    axes[2].set_ylabel("CoP [m]")
+    axes[3].plot(t, frame["f_normal_N"], color="k")
+    axes[3].set_ylabel("normal force [N]")
+    axes[3].set_xlabel("time [s]")
+    for ax in axes[:2]:
+        ax.legend(fontsize=8)
+    axes[0].set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_compare(frames: dict[str, pd.DataFrame], path: Path, title: str, foot=(-0.1, 0.1)):
+    """Fig. 9 look-alike: several controllers' responses to one impulse."""
+    fig, axes = plt.subplots(3, 2, figsize=(9.0, 7.0), sharex=True)
+    for label, frame in frames.items():
+        t = frame["t_s"]
+        qs = _series(frame, "q", "_rad")
+        taus = _series(frame, "tau", "_Nm")
+        for j in range(min(2, len(qs))):
+            axes[0, j].plot(t, frame[qs[j]], label=label)
+            axes[0, j].set_ylabel(f"{_joint_name(j, len(qs))} angle [rad]")
+            axes[1, j].plot(t, frame[taus[j]], label=label)
+            axes[1, j].set_ylabel(f"{_joint_name(j, len(qs))} torque [N m]")
+        axes[2, 0].plot(t, frame["cop_m"], label=label)
+        axes[2, 1].plot(t, frame["f_normal_N"], label=label)
+    for f in foot:
+        axes[2, 0].axhline(f, color="r", ls="--", lw=0.8)
+    axes[2, 0].set_ylabel("CoP [m]")
+    axes[2, 1].set_ylabel("normal force [N]")
+    for ax in axes[2]:
+        ax.set_xlabel("time [s]")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_sweep(table: pd.DataFrame, path: Path, title: str, foot=(-0.1, 0.1)) -> Path:
+    """Peak |CoP| against impulse per controller; failed trials as crosses."""
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for (c, v), g in table.groupby(["controller", "variant"], sort=False):
+        label = c if v == "default" else f"{c} {v}"
+        (line,) = ax.plot(g["impulse_Ns"], g["max_cop_m"], marker=".", label=label)
+        bad = g[g["survived"] != True]  # noqa: E712
+        ax.plot(bad["impulse_Ns"], bad["max_cop_m"], "x", color=line.get_color())
+    ax.axhline(max(abs(foot[0]), abs(foot[1])), color="r", ls="--", lw=0.8, label="foot edge")
+    ax.set_xlabel("impulse [N s]")
+    ax.set_ylabel("peak |CoP| [m]  (x: failed)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def make_plots(study, table: pd.DataFrame, store, folder: Path) -> list[Path]:
+    """The plots ``study.output.plots`` asks for, written into ``folder``."""
+    folder = Path(folder)
+    foot = tuple(dict(study.failure)["foot_m"])
+    out = []
+    for kind in study.output.plots:
+        if kind == "bars":
+            out.append(plot_bars(table, folder / "max_impulse.png", study.title))
+        elif kind == "sweep":
+            out.append(plot_sweep(table, folder / "sweep.png", study.title, foot))
+        elif kind == "response":
+            for _, row in table.iterrows():
+                frame = store.trajectory(row["case_key"]) if row["case_key"] else None
+                if frame is None:
+                    continue
+                name = f"response_{row['controller']}_{row['variant']}_{row['impulse_Ns']:g}Ns.png"
+                outcome = "recovered" if _survived(row["survived"]) else f"failed: {row['failure']}"
+                title = (
+                    f"{row['controller']} ({row['variant']}): {row['impulse_Ns']:g} N s impulse, "
+                    f"{outcome}"
+                )
+                out.append(plot_response(frame, folder / name, title, foot))
+        elif kind == "compare":
+            for impulse, g in table.groupby("impulse_Ns", sort=True):
+                frames = {}
+                for _, row in g.iterrows():
+                    frame = store.trajectory(row["case_key"]) if row["case_key"] else None
+                    if frame is not None:
+                        lab = (
+                            row["controller"]
+                            if row["variant"] == "default"
+                            else (f"{row['controller']} {row['variant']}")
+                        )
+                        frames[lab] = frame
+                if frames:
+                    title = f"{study.title}: {impulse:g} N s impulse"
+                    out.append(
+                        plot_compare(frames, folder / f"compare_{impulse:g}Ns.png", title, foot)
+                    )
+    return out

@@ -1,0 +1,638 @@
+"""Declared studies: one TOML file each (``studies/<name>.toml``), loaded and validated
+into frozen dataclasses.
+
+Every key of a study file is known here; an unknown key or a bad value is a
+``ValueError`` that names the file and the key.  Loading needs no CasADi: the
+checks that need the controller registry (names, parameter names and values) are in
+:func:`check_runnable`, which the runner calls before it starts.
+
+The schema (every key; defaults in brackets) is in the README and in
+:data:`SCHEMA_HELP`; the shipped studies in ``studies/`` use it.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from lab.failure import FailureCriteria
+
+ROOT = Path(__file__).resolve().parent.parent
+STUDY_DIR = ROOT / "studies"
+PAPER_FILE = ROOT / "data" / "paper.toml"
+
+# The lab's standard trial length [s]: failure "not back at upright rest by t_final"
+# depends on it, so a study that changes it must say why (``[simulation] note``).
+STANDARD_T_FINAL_S = 5.0
+
+MODEL_BUILDERS = ("double_pendulum", "planar_biped")
+DISTURBANCE_KINDS = ("impulse", "push")
+PLOT_KINDS = ("bars", "response", "compare", "sweep")
+
+Params = tuple[tuple[str, Any], ...]
+
+
+def _freeze(value):
+    """TOML value -> hashable: lists become tuples, tables become sorted pairs."""
+    if isinstance(value, list):
+        return tuple(_freeze(v) for v in value)
+    if isinstance(value, dict):
+        return tuple((k, _freeze(v)) for k, v in value.items())
+    return value
+
+
+def _thaw(value):
+    """Params -> plain JSON-able values (tuples become lists)."""
+    if isinstance(value, tuple):
+        return [_thaw(v) for v in value]
+    return value
+
+
+def params_dict(params: Params) -> dict[str, Any]:
+    """A Params tuple as a plain dict of JSON-able values (lists, numbers, strings)."""
+    return {k: _thaw(v) for k, v in params}
+
+
+# --- dataclasses -----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """``[model]``: a builder of :mod:`lab.models` and its parameters."""
+
+    builder: str = "double_pendulum"
+    params: Params = ()
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """One ``[[controller]]`` entry (after expanding its ``sweep``)."""
+
+    name: str
+    variant: str = "default"
+    params: Params = ()
+    paper: str | None = None  # key into data/paper.toml [max_impulse.*]
+
+
+@dataclass(frozen=True)
+class DisturbanceSpec:
+    """``[disturbance]``: where the push acts and its magnitudes.
+
+    ``impulse_Ns`` is the grid of impulse magnitudes for an impulse study (or empty
+    when ``[search]`` finds the magnitude); a push study has ``force_N`` x
+    ``duration_s``."""
+
+    kind: str = "impulse"
+    link: int = -1
+    at_frac: float = 0.5
+    t_s: float = 0.0
+    impulse_Ns: tuple[float, ...] = ()
+    force_N: tuple[float, ...] = ()
+    duration_s: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class SimulationSpec:
+    """``[simulation]``: the arguments of :func:`lab.simulate`."""
+
+    t_final_s: float = STANDARD_T_FINAL_S
+    dt_s: float = 1e-4
+    record_dt_s: float = 1e-3
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class SearchSpec:
+    """``[search]``: bisection for the largest survivable impulse, to ``resolution_Ns``,
+    in ``[low_Ns, high_Ns]``, after ``probes`` evenly spaced coarse probes (which also
+    check that survival is monotone in the impulse)."""
+
+    low_Ns: float = 0.0
+    high_Ns: float = 40.0
+    resolution_Ns: float = 0.1
+    probes: int = 9
+
+
+@dataclass(frozen=True)
+class BoundSpec:
+    """``[bound]``: ask :func:`lab.recoverability_bound` for the physical limit."""
+
+    enabled: bool = False
+    params: Params = ()
+
+
+@dataclass(frozen=True)
+class OutputSpec:
+    """``[output]``: what to keep and write."""
+
+    trajectories: bool = False
+    trajectory_dt_s: float = 0.01
+    latex: bool = False
+    plots: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Study:
+    name: str
+    title: str
+    description: str
+    path: str
+    model: ModelSpec
+    controllers: tuple[ControllerSpec, ...]
+    disturbance: DisturbanceSpec
+    simulation: SimulationSpec
+    failure: Params
+    search: SearchSpec | None = None
+    bound: BoundSpec = field(default_factory=BoundSpec)
+    output: OutputSpec = field(default_factory=OutputSpec)
+
+    @property
+    def kind(self) -> str:
+        """``"search"`` (largest survivable impulse) or ``"grid"`` (one trial per case)."""
+        return "search" if self.search is not None else "grid"
+
+    @property
+    def criteria(self) -> FailureCriteria:
+        return FailureCriteria(**params_dict(self.failure))
+
+    def as_dict(self) -> dict:
+        """The resolved study (every default filled in), JSON-able."""
+
+        def plain(obj):
+            if isinstance(obj, dict):
+                return {k: plain(v) for k, v in obj.items()}
+            if isinstance(obj, (list, tuple)):
+                return [plain(v) for v in obj]
+            return obj
+
+        d = asdict(self)
+        for key in ("model", "bound"):
+            d[key]["params"] = params_dict(getattr(self, key).params)
+        d["controllers"] = [
+            {**asdict(c), "params": params_dict(c.params)} for c in self.controllers
+        ]
+        d["failure"] = params_dict(self.failure)
+        d["kind"] = self.kind
+        return plain(d)
+
+
+# --- validation helpers ------------------------------------------------------------
+
+
+class _Table:
+    """Reads one TOML table, remembering which keys were used, for error messages."""
+
+    def __init__(self, data: Any, where: str, file: str):
+        if not isinstance(data, dict):
+            raise ValueError(f"{file}: {where} must be a table, got {data!r}")
+        self.data, self.where, self.file = data, where, file
+        self.used: set[str] = set()
+
+    def err(self, key: str, msg: str) -> ValueError:
+        return ValueError(f"{self.file}: {self.where}{key} {msg}")
+
+    def _key(self, key):
+        return f"{self.where}{key}"
+
+    def get(self, key, default=None, kind=None):
+        self.used.add(key)
+        if key not in self.data:
+            return default
+        v = self.data[key]
+        if kind is not None and not _is(v, kind):
+            raise self.err(key, f"= {v!r} is not allowed: it must be {_kind_name(kind)}")
+        return v
+
+    def number(self, key, default, *, positive=False, nonneg=False, integer=False):
+        v = self.get(key, default, int if integer else float)
+        if v is None:
+            return None
+        v = int(v) if integer else float(v)
+        if not math.isfinite(v):
+            raise self.err(key, f"= {v!r} is not allowed: it must be finite")
+        if positive and not v > 0:
+            raise self.err(key, f"= {v!r} is not allowed: it must be > 0")
+        if nonneg and not v >= 0:
+            raise self.err(key, f"= {v!r} is not allowed: it must be >= 0")
+        return v
+
+    def choice(self, key, default, choices):
+        v = self.get(key, default, str)
+        if v not in choices:
+            raise self.err(key, f"= {v!r} is not allowed: choose one of {', '.join(choices)}")
+        return v
+
+    def finish(self) -> None:
+        unknown = [k for k in self.data if k not in self.used]
+        if unknown:
+            allowed = ", ".join(sorted(self.used))
+            raise ValueError(
+                f"{self.file}: unknown key {self._key(unknown[0])}"
+                + (f" (and {', '.join(unknown[1:])})" if unknown[1:] else "")
+                + f"; allowed in {self.where.rstrip('.') or 'the top level'}: {allowed}"
+            )
+
+
+def _is(v, kind) -> bool:
+    if kind is float:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+    if kind is int:
+        return isinstance(v, int) and not isinstance(v, bool)
+    return isinstance(v, kind)
+
+
+def _kind_name(kind) -> str:
+    return {float: "a number", int: "an integer", str: "a string", bool: "true or false"}.get(
+        kind, getattr(kind, "__name__", str(kind))
+    )
+
+
+def magnitudes(t: _Table, key: str) -> tuple[float, ...]:
+    """A list of numbers, or ``{start, stop, step}`` with ``stop`` included."""
+    v = t.get(key, [])
+    if isinstance(v, dict):
+        g = _Table(v, f"{t.where}{key}.", t.file)
+        start = g.number("start", None)
+        stop = g.number("stop", None)
+        step = g.number("step", None, positive=True)
+        g.finish()
+        if start is None or stop is None or step is None:
+            raise t.err(key, "must give start, stop and step")
+        n = round((stop - start) / step)
+        if n < 0 or abs(start + n * step - stop) > 1e-9 * max(1.0, abs(stop)):
+            raise t.err(
+                key,
+                f"= {v!r} is not allowed: (stop - start) must be a whole number >= 0 of steps",
+            )
+        return tuple(round(start + i * step, 12) for i in range(n + 1))
+    if not isinstance(v, list) or not all(_is(x, float) for x in v):
+        raise t.err(key, f"= {v!r} is not allowed: give a list of numbers or {{start, stop, step}}")
+    out = tuple(float(x) for x in v)
+    if not all(math.isfinite(x) for x in out):
+        raise t.err(key, f"= {v!r} is not allowed: every value must be finite")
+    return out
+
+
+def _params(t: _Table, key: str) -> Params:
+    v = t.get(key, {})
+    if not isinstance(v, dict):
+        raise t.err(key, f"= {v!r} is not allowed: it must be a table of parameters")
+    return _freeze(v)
+
+
+# --- paper data --------------------------------------------------------------------
+
+
+def paper_data(path: str | Path = PAPER_FILE) -> dict:
+    """``data/paper.toml``: the paper's published parameters and numbers."""
+    with open(path, "rb") as f:
+        return tomllib.load(f)
+
+
+def paper_max_impulse(key: str | None, data: dict | None = None) -> tuple[float, str]:
+    """(the paper's largest survivable impulse [N s] or NaN, a note saying where from)."""
+    data = paper_data() if data is None else data
+    entry = data.get("max_impulse", {}).get(key or "", None)
+    if entry is None:
+        return math.nan, "not in the paper"
+    return float(entry.get("value_Ns", math.nan)), str(entry.get("note", ""))
+
+
+# --- loading -----------------------------------------------------------------------
+
+
+def study_path(name_or_path: str | Path) -> Path:
+    """A study name (``paper-fig6``) or a path to a TOML file."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.exists():
+            raise ValueError(f"study file {str(p)!r} does not exist")
+        return p
+    cand = STUDY_DIR / f"{name_or_path}.toml"
+    if not cand.exists():
+        raise ValueError(
+            f"study {str(name_or_path)!r} is not defined; available: {', '.join(available())}"
+        )
+    return cand
+
+
+def available() -> list[str]:
+    """Names of the shipped studies (``studies/*.toml``), sorted."""
+    return sorted(p.stem for p in STUDY_DIR.glob("*.toml"))
+
+
+def load(name_or_path: str | Path) -> Study:
+    """Load and validate a study file."""
+    path = study_path(name_or_path)
+    with open(path, "rb") as f:
+        try:
+            data = tomllib.load(f)
+        except tomllib.TOMLDecodeError as err:
+            raise ValueError(f"{path}: not valid TOML: {err}") from None
+    return from_dict(data, file=str(path), default_name=path.stem)
+
+
+def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> Study:
+    """Validate a study given as a dict (the parsed TOML)."""
+    top = _Table(data, "", file)
+    paper = paper_data()
+
+    s = _Table(top.get("study", {}), "[study] ", file)
+    name = s.get("name", default_name, str)
+    title = s.get("title", name, str)
+    description = s.get("description", "", str)
+    s.finish()
+
+    m = _Table(top.get("model", {}), "[model] ", file)
+    model = ModelSpec(m.choice("builder", "double_pendulum", MODEL_BUILDERS), _params(m, "params"))
+    m.finish()
+    _check_model(model, file)
+
+    sim_t = _Table(top.get("simulation", {}), "[simulation] ", file)
+    sim = SimulationSpec(
+        t_final_s=sim_t.number("t_final_s", STANDARD_T_FINAL_S, positive=True),
+        dt_s=sim_t.number("dt_s", 1e-4, positive=True),
+        record_dt_s=sim_t.number("record_dt_s", 1e-3, positive=True),
+        note=sim_t.get("note", "", str),
+    )
+    sim_t.finish()
+    n_steps = round(sim.t_final_s / sim.dt_s)
+    if abs(n_steps * sim.dt_s - sim.t_final_s) > 1e-9 * max(1.0, sim.t_final_s):
+        raise ValueError(
+            f"{file}: [simulation] t_final_s = {sim.t_final_s!r} is not allowed with "
+            f"dt_s = {sim.dt_s!r}: it must be a whole number of steps"
+        )
+    if sim.t_final_s != STANDARD_T_FINAL_S and not sim.note.strip():
+        raise ValueError(
+            f"{file}: [simulation] t_final_s = {sim.t_final_s!r} differs from the lab's "
+            f"{STANDARD_T_FINAL_S} s, which changes what counts as a failure (the trial "
+            "must be back at rest by t_final): say why in [simulation] note"
+        )
+
+    failure = _failure(top.get("failure", {}), file)
+
+    d = _Table(top.get("disturbance", {}), "[disturbance] ", file)
+    kind = d.choice("kind", "impulse", DISTURBANCE_KINDS)
+    link = d.get("link", -1, int)
+    at = d.number("at_frac", 0.5)
+    if not 0.0 <= at <= 1.0:
+        raise d.err("at_frac", f"= {at!r} is not allowed: it must lie in [0, 1]")
+    t_s = d.number("t_s", 0.0, nonneg=True)
+    dist = DisturbanceSpec(
+        kind=kind,
+        link=link,
+        at_frac=at,
+        t_s=t_s,
+        impulse_Ns=magnitudes(d, "impulse_Ns") if kind == "impulse" else (),
+        force_N=magnitudes(d, "force_N") if kind == "push" else (),
+        duration_s=magnitudes(d, "duration_s") if kind == "push" else (),
+    )
+    if any(x <= 0 for x in dist.duration_s):
+        raise d.err("duration_s", f"= {list(dist.duration_s)!r} is not allowed: each must be > 0")
+    d.finish()
+
+    search = None
+    if "search" in data:
+        q = _Table(data["search"], "[search] ", file)
+        search = SearchSpec(
+            low_Ns=q.number("low_Ns", 0.0, nonneg=True),
+            high_Ns=q.number("high_Ns", 40.0, positive=True),
+            resolution_Ns=q.number("resolution_Ns", 0.1, positive=True),
+            probes=q.number("probes", 9, integer=True),
+        )
+        top.used.add("search")
+        q.finish()
+        _check_search(search, file)
+        if kind != "impulse":
+            raise ValueError(
+                f"{file}: [search] needs [disturbance] kind = 'impulse' (it searches the "
+                "impulse magnitude); use a force x duration grid for pushes"
+            )
+        if dist.impulse_Ns:
+            raise ValueError(
+                f"{file}: [disturbance] impulse_Ns is not allowed with [search]: the search "
+                "chooses the magnitudes"
+            )
+    elif kind == "impulse" and not dist.impulse_Ns:
+        raise ValueError(
+            f"{file}: [disturbance] impulse_Ns is missing: give the magnitudes, or add [search]"
+        )
+    elif kind == "push" and not (dist.force_N and dist.duration_s):
+        raise ValueError(f"{file}: [disturbance] a push needs force_N and duration_s")
+
+    b = _Table(top.get("bound", {}), "[bound] ", file)
+    bound = BoundSpec(enabled=b.get("enabled", False, bool), params=_params(b, "params"))
+    b.finish()
+
+    o = _Table(top.get("output", {}), "[output] ", file)
+    plots = o.get("plots", [], list)
+    for p in plots:
+        if p not in PLOT_KINDS:
+            raise o.err("plots", f"= {plots!r} is not allowed: each of {', '.join(PLOT_KINDS)}")
+    output = OutputSpec(
+        trajectories=o.get("trajectories", False, bool),
+        trajectory_dt_s=o.number("trajectory_dt_s", 0.01, positive=True),
+        latex=o.get("latex", False, bool),
+        plots=tuple(plots),
+    )
+    o.finish()
+    if "bars" in output.plots and search is None:
+        raise o.err("plots", "'bars' (the Fig. 6 look-alike) needs a [search] study")
+    for p in ("response", "compare"):
+        if p in output.plots and not output.trajectories:
+            raise o.err("plots", f"{p!r} needs [output] trajectories = true")
+
+    ctrl_list = top.get("controller", [])
+    if not isinstance(ctrl_list, list) or not ctrl_list:
+        raise ValueError(f"{file}: [[controller]] is missing: a study needs at least one")
+    controllers = tuple(
+        c for i, entry in enumerate(ctrl_list) for c in _controllers(entry, i, file, paper)
+    )
+    seen = set()
+    for c in controllers:
+        if (c.name, c.variant) in seen:
+            raise ValueError(
+                f"{file}: [[controller]] {c.name!r} variant {c.variant!r} appears twice; "
+                "give each entry a distinct variant"
+            )
+        seen.add((c.name, c.variant))
+    top.finish()
+    return Study(
+        name=name,
+        title=title,
+        description=description,
+        path=file,
+        model=model,
+        controllers=controllers,
+        disturbance=dist,
+        simulation=sim,
+        failure=failure,
+        search=search,
+        bound=bound,
+        output=output,
+    )
+
+
+def _check_model(model: ModelSpec, file: str) -> None:
+    from lab import params as P
+
+    build = {"double_pendulum": P.double_pendulum_params, "planar_biped": P.planar_biped_params}
+    try:
+        build[model.builder](**params_dict(model.params))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{file}: [model] params: {err}") from None
+
+
+def _check_search(s: SearchSpec, file: str) -> None:
+    r = s.resolution_Ns
+    for key in ("low_Ns", "high_Ns"):
+        v = getattr(s, key)
+        if abs(round(v / r) * r - v) > 1e-9 * max(1.0, v):
+            raise ValueError(
+                f"{file}: [search] {key} = {v!r} is not allowed: it must be a whole multiple "
+                f"of resolution_Ns = {r!r}"
+            )
+    if not s.high_Ns > s.low_Ns:
+        raise ValueError(f"{file}: [search] high_Ns = {s.high_Ns!r} must exceed low_Ns")
+    n_steps = round((s.high_Ns - s.low_Ns) / r)
+    if not 2 <= s.probes <= n_steps + 1:
+        raise ValueError(
+            f"{file}: [search] probes = {s.probes!r} is not allowed: it must lie in "
+            f"[2, {n_steps + 1}] (the bracket holds {n_steps + 1} grid points)"
+        )
+
+
+def _failure(data, file: str) -> Params:
+    t = _Table(data, "[failure] ", file)
+    defaults = FailureCriteria().as_dict()
+    values = {}
+    for key, default in defaults.items():
+        v = t.get(key, default)
+        if key == "foot_m":
+            if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(_is(x, float) for x in v)):
+                raise t.err(key, f"= {v!r} is not allowed: it must be [lo, hi] in metres")
+            v = [float(x) for x in v]
+        elif key == "torso_above_horizontal":
+            if not isinstance(v, bool):
+                raise t.err(key, f"= {v!r} is not allowed: it must be true or false")
+        elif key == "friction" and (v is None or v == "none"):
+            v = None
+        elif not _is(v, float):
+            raise t.err(key, f"= {v!r} is not allowed: it must be a number")
+        else:
+            v = float(v)
+        values[key] = v
+    t.finish()
+    try:
+        FailureCriteria(**{k: tuple(v) if k == "foot_m" else v for k, v in values.items()})
+    except ValueError as err:
+        raise ValueError(f"{file}: [failure] {err}") from None
+    return _freeze(values)
+
+
+def _controllers(entry, i: int, file: str, paper: dict) -> list[ControllerSpec]:
+    t = _Table(entry, f"[[controller]] #{i + 1} ", file)
+    name = t.get("name", None, str)
+    if not name:
+        raise t.err("name", "is missing: name a registered controller")
+    t.where = f"[[controller]] {name!r} "
+    variant = t.get("variant", None, str)
+    params = _params(t, "params")
+    paper_key = t.get("paper", None, str)
+    sweep = t.get("sweep", {}, dict)
+    t.finish()
+    if paper_key is not None and paper_key not in paper.get("max_impulse", {}):
+        raise t.err(
+            "paper",
+            f"= {paper_key!r} is not allowed: data/paper.toml has "
+            f"{', '.join(paper.get('max_impulse', {}))}",
+        )
+    if paper_key is None and name in paper.get("max_impulse", {}):
+        paper_key = name
+    for k, values in sweep.items():
+        if not isinstance(values, list) or not values:
+            raise t.err(f"sweep.{k}", f"= {values!r} is not allowed: give a non-empty list")
+        if k in dict(params):
+            raise t.err(f"sweep.{k}", "is also in params: give it in one place")
+    base = variant or ("default" if not params else _label(params))
+    if not sweep:
+        return [ControllerSpec(name, base, params, paper_key)]
+    out = []
+    for combo in itertools.product(*sweep.values()):
+        extra = tuple(zip(sweep.keys(), (_freeze(v) for v in combo)))
+        label = _label(extra)
+        out.append(
+            ControllerSpec(
+                name,
+                label if base == "default" else f"{base},{label}",
+                params + extra,
+                paper_key,
+            )
+        )
+    return out
+
+
+def _label(params: Params) -> str:
+    return ",".join(f"{k}={_thaw(v)}" for k, v in params)
+
+
+# --- checks that need the controller registry ---------------------------------------
+
+
+def check_runnable(study: Study) -> dict[tuple[str, str], str]:
+    """Controllers registered, their parameter names known and their values accepted
+    (each is built once on the study's model), else a ``ValueError`` naming the
+    missing controller or the bad key and the file.  Returns each (name, variant)'s
+    kind, ``"continuous"`` or ``"sampled"``."""
+    import controllers
+
+    missing = sorted({c.name for c in study.controllers} - set(controllers.available()))
+    if missing:
+        raise ValueError(
+            f"study {study.name!r} ({study.path}) needs controller(s) {', '.join(missing)}, "
+            f"which {'is' if len(missing) == 1 else 'are'} not registered; "
+            f"available: {', '.join(controllers.available())}"
+        )
+    from lab.models import build_model
+
+    model = build_model(_model_params(study.model))
+    kinds = {}
+    for c in study.controllers:
+        allowed = controllers.parameters(c.name)
+        unknown = [k for k, _ in c.params if k not in allowed]
+        if unknown:
+            raise ValueError(
+                f"{study.path}: [[controller]] {c.name!r} params.{unknown[0]} is not a "
+                f"parameter of {c.name!r}; allowed: {', '.join(allowed)}"
+            )
+        try:
+            ctrl = controllers.make(c.name, model, **resolved_controller_params(study, c))
+        except (TypeError, ValueError) as err:
+            raise ValueError(
+                f"{study.path}: [[controller]] {c.name!r} variant {c.variant!r} params: {err}"
+            ) from None
+        kinds[(c.name, c.variant)] = getattr(ctrl, "kind", "continuous")
+    return kinds
+
+
+def _model_params(spec: ModelSpec):
+    from lab import params as P
+
+    build = {"double_pendulum": P.double_pendulum_params, "planar_biped": P.planar_biped_params}
+    return build[spec.builder](**params_dict(spec.params))
+
+
+def resolved_controller_params(study: Study, c: ControllerSpec) -> dict:
+    """The controller's parameters as built: the study's foot (``[failure] foot_m``)
+    is passed to every controller that takes ``foot_m`` and does not set it, so a
+    controller and the failure check always agree on the foot."""
+    import controllers
+
+    params = params_dict(c.params)
+    if "foot_m" in controllers.parameters(c.name) and "foot_m" not in params:
+        params["foot_m"] = list(params_dict(study.failure)["foot_m"])
+    return params

@@ -1,0 +1,238 @@
+"""Study files: loading, validation errors that name the key and the file, and the
+paper's data as transcribed in data/paper.toml."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import controllers
+from lab import study as S
+from lab.models import double_pendulum
+
+MINIMAL = """
+[disturbance]
+impulse_Ns = [5.0]
+
+[[controller]]
+name = "lqr"
+"""
+
+
+def write(tmp_path, text: str, name: str = "s.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def load_text(tmp_path, text: str):
+    return S.load(write(tmp_path, text))
+
+
+# --- the shipped studies ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", S.available())
+def test_every_shipped_study_loads_and_is_json(name):
+    st = S.load(name)
+    assert st.name == name
+    json.dumps(st.as_dict())  # the manifest stores it
+
+
+def test_the_five_studies_of_the_issue_are_shipped():
+    assert {"paper-fig5", "paper-fig6", "paper-fig9", "impulse-sweep", "readings"} <= set(
+        S.available()
+    )
+
+
+def test_paper_fig6_is_the_papers_comparison():
+    st = S.load("paper-fig6")
+    assert st.kind == "search"
+    assert [c.name for c in st.controllers] == ["lqr", "lqr_sat", "clqr", "copr"]
+    assert st.search.resolution_Ns == 0.1
+    assert dict(st.failure)["foot_m"] == (-0.1, 0.1)
+    assert st.model.builder == "double_pendulum"
+    assert S.params_dict(st.model.params) == {"m1": 35.0, "m2": 35.0, "L1": 1.0, "L2": 1.0}
+    assert st.disturbance.link == -1 and st.disturbance.at_frac == 0.5
+    assert st.bound.enabled
+    assert st.simulation.t_final_s == S.STANDARD_T_FINAL_S
+
+
+def test_readings_ablates_copr_readings_and_the_clqr_horizon():
+    st = S.load("readings")
+    copr = [c for c in st.controllers if c.name == "copr"]
+    clqr = [c for c in st.controllers if c.name == "clqr"]
+    readings = {(dict(c.params)["cm_reading"], dict(c.params)["cop_star"]) for c in copr}
+    assert readings == {
+        (cm, cs)
+        for cm in ("least_norm", "printed")
+        for cs in ("keep_sign", "raw", "current_normal")
+    }
+    horizons = sorted(dict(c.params)["horizon_s"] for c in clqr)
+    assert horizons[0] == 0.3 and horizons[-1] == 2.0 and 1.0 in horizons
+
+
+def test_impulse_sweep_grid_is_0_to_30_in_1Ns_steps():
+    st = S.load("impulse-sweep")
+    assert st.disturbance.impulse_Ns == tuple(float(i) for i in range(31))
+
+
+# --- validation ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("colour = 'red'\n" + MINIMAL, "colour"),
+        (
+            "[search]\nresolutoin_Ns = 0.1\n" + MINIMAL.replace("impulse_Ns = [5.0]", ""),
+            "resolutoin_Ns",
+        ),
+        (MINIMAL + "params = {}\ngains = 3\n", "gains"),
+        ("[simulation]\ndt = 1e-4\n" + MINIMAL, "dt"),
+        ("[failure]\nfoot = [-0.1, 0.1]\n" + MINIMAL, "foot"),
+        ("[output]\nplot = ['bars']\n" + MINIMAL, "plot"),
+    ],
+)
+def test_unknown_keys_are_errors_naming_key_and_file(tmp_path, text, key):
+    with pytest.raises(ValueError) as err:
+        load_text(tmp_path, text)
+    assert key in str(err.value)
+    assert "s.toml" in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("[search]\nresolution_Ns = -0.1\n[[controller]]\nname = 'lqr'\n", "resolution_Ns"),
+        ("[search]\nprobes = 1\n[[controller]]\nname = 'lqr'\n", "probes"),
+        ("[search]\nlow_Ns = 0.05\n[[controller]]\nname = 'lqr'\n", "low_Ns"),
+        (
+            "[disturbance]\nat_frac = 2.0\nimpulse_Ns = [1.0]\n[[controller]]\nname = 'lqr'\n",
+            "at_frac",
+        ),
+        ("[disturbance]\nimpulse_Ns = 'many'\n[[controller]]\nname = 'lqr'\n", "impulse_Ns"),
+        (
+            "[disturbance]\nimpulse_Ns = {start = 0.0, stop = 1.05, step = 0.1}\n"
+            "[[controller]]\nname = 'lqr'\n",
+            "impulse_Ns",
+        ),
+        ("[failure]\nfoot_m = [0.1, -0.1]\n" + MINIMAL, "foot_m"),
+        ("[failure]\nrest_angle_rad = -1.0\n" + MINIMAL, "rest_angle_rad"),
+        ("[model]\nbuilder = 'triple'\n" + MINIMAL, "builder"),
+        ("[model]\nparams = { m3 = 1.0 }\n" + MINIMAL, "m3"),
+        ("[model]\nparams = { m1 = -35.0 }\n" + MINIMAL, "mass_kg"),
+        ("[simulation]\nt_final_s = 2.0\n" + MINIMAL, "t_final_s"),
+        ("[simulation]\ndt_s = 3e-4\n" + MINIMAL, "t_final_s"),
+        ("[disturbance]\nimpulse_Ns = [5.0]\n", "[[controller]]"),
+        (MINIMAL + "[[controller]]\nname = 'lqr'\n", "twice"),
+        ("[output]\nplots = ['bars']\n" + MINIMAL, "plots"),
+        ("[output]\nplots = ['response']\n" + MINIMAL, "plots"),
+        (MINIMAL + "paper = 'nobody'\n", "paper"),
+    ],
+)
+def test_bad_values_are_errors_naming_key_and_file(tmp_path, text, key):
+    with pytest.raises(ValueError) as err:
+        load_text(tmp_path, text)
+    assert key in str(err.value)
+    assert "s.toml" in str(err.value)
+
+
+def test_shorter_trials_need_a_stated_reason(tmp_path):
+    # A shorter t_final changes what counts as a failure (back at rest by t_final),
+    # so it is only allowed with a note saying why.
+    st = load_text(
+        tmp_path, "[simulation]\nt_final_s = 2.0\nnote = 'a quick look only'\n" + MINIMAL
+    )
+    assert st.simulation.t_final_s == 2.0 and st.simulation.note
+
+
+def test_grid_and_sweep_expand(tmp_path):
+    st = load_text(
+        tmp_path,
+        """
+[disturbance]
+impulse_Ns = { start = 0.0, stop = 3.0, step = 0.5 }
+[[controller]]
+name = "copr"
+params = { k_CoP = 100.0 }
+sweep = { cm_reading = ["least_norm", "printed"] }
+""",
+    )
+    assert st.disturbance.impulse_Ns == (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+    assert [c.variant for c in st.controllers] == [
+        "k_CoP=100.0,cm_reading=least_norm",
+        "k_CoP=100.0,cm_reading=printed",
+    ]
+    assert all(dict(c.params)["k_CoP"] == 100.0 for c in st.controllers)
+
+
+def test_unknown_study_name_lists_the_available_ones():
+    with pytest.raises(ValueError, match="paper-fig6"):
+        S.load("no-such-study")
+
+
+# --- checks that need the registry --------------------------------------------------
+
+
+def test_missing_controller_is_a_clear_error(tmp_path):
+    st = load_text(tmp_path, MINIMAL.replace("'lqr'", "'x'").replace('"lqr"', '"not_yet"'))
+    with pytest.raises(ValueError) as err:
+        S.check_runnable(st)
+    assert "not_yet" in str(err.value) and "not registered" in str(err.value)
+
+
+def test_paper_studies_fail_clearly_before_clqr_exists(monkeypatch):
+    # Whether or not clqr is registered today, a paper study that names it must say
+    # so when it is not (the registry without it is what the lab had before clqr).
+    monkeypatch.delitem(controllers.registry._REGISTRY, "clqr", raising=False)
+    for name in ("paper-fig6", "paper-fig9"):
+        with pytest.raises(ValueError) as err:
+            S.check_runnable(S.load(name))
+        assert "clqr" in str(err.value) and "not registered" in str(err.value)
+        assert name in str(err.value)
+
+
+def test_unknown_and_bad_controller_parameters_name_the_key(tmp_path):
+    st = load_text(tmp_path, MINIMAL + "params = { gain = 1.0 }\n")
+    with pytest.raises(ValueError, match=r"s\.toml.*gain"):
+        S.check_runnable(st)
+    st = load_text(tmp_path, MINIMAL.replace('"lqr"', '"copr"') + "params = { cm_reading = 'x' }\n")
+    with pytest.raises(ValueError, match=r"s\.toml.*cm_reading"):
+        S.check_runnable(st)
+
+
+def test_the_study_foot_reaches_controllers_that_take_one(tmp_path):
+    st = load_text(
+        tmp_path, "[failure]\nfoot_m = [-0.05, 0.12]\n" + MINIMAL.replace('"lqr"', '"lqr_sat"')
+    )
+    assert S.resolved_controller_params(st, st.controllers[0])["foot_m"] == [-0.05, 0.12]
+
+
+# --- the paper's data -----------------------------------------------------------------
+
+
+def test_paper_numbers():
+    d = S.paper_data()
+    assert S.paper_max_impulse("copr", d) == (23.0, "stated in text, Section III.A")
+    assert S.paper_max_impulse("clqr", d)[0] == 21.0
+    for name in ("lqr", "lqr_sat"):
+        value, note = S.paper_max_impulse(name, d)
+        assert np.isnan(value) and note == "bar chart only, no number published"
+    assert d["foot"]["foot_m"] == [-0.1, 0.1]
+    assert d["table_I"]["k_CMp"] == 400.0 and d["table_I"]["K_tau_diag"] == [1e4, 1e4]
+
+
+def test_paper_K_LQR_matches_the_gain_from_its_Q_and_R():
+    # Independent check of the transcription: python-control's LQR on the Fig. 4 model
+    # with the paper's Q and R.  0.1 %: the paper prints 4-5 significant digits
+    # (77.62 is rounded to 0.065 %).
+    from controllers.lqr import lqr_gain
+
+    d = S.paper_data()
+    m = d["fig4_model"]
+    model = double_pendulum(m["m1_kg"], m["m2_kg"], m["L1_m"], m["L2_m"])
+    K = lqr_gain(model, d["lqr"]["Q_diag"], d["lqr"]["R_diag"])
+    np.testing.assert_allclose(K, np.array(d["lqr"]["K_LQR"]), rtol=1e-3)
