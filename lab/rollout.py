@@ -13,7 +13,9 @@ Compiled rollouts are cached per controller, so a sweep compiles each once.
 
 from __future__ import annotations
 
+import atexit
 import functools
+import gc
 import os
 import shutil
 import tempfile
@@ -24,11 +26,19 @@ import casadi as ca
 _CACHE: weakref.WeakKeyDictionary[object, dict] = weakref.WeakKeyDictionary()
 
 # CasADi's shell JIT writes its .c/.o/.so files to a work directory, the current one
-# by default (it removes them when the Functions are destroyed; a killed process
-# leaves them behind): keep them out of the user's tree.
-_JIT_DIR = os.path.join(tempfile.gettempdir(), "balance-lab-jit")
-os.makedirs(_JIT_DIR, exist_ok=True)
+# by default, and removes them only when a Function is destroyed, which many exits
+# skip.  Each process gets its own folder; at exit the compiled Functions are
+# dropped first (so CasADi removes its files) and then the folder.
+_JIT_DIR = tempfile.mkdtemp(prefix="balance-lab-jit-")
 ca.GlobalOptions.setTempWorkDir(_JIT_DIR + os.sep)
+
+
+@atexit.register
+def _remove_jit_dir() -> None:
+    _CACHE.clear()
+    _PAIRS.clear()
+    gc.collect()
+    shutil.rmtree(_JIT_DIR, ignore_errors=True)
 
 
 @functools.cache
