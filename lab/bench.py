@@ -90,11 +90,15 @@ def bench_controllers(repeats: int = 3) -> list[str]:
         if ctrl.kind != "sampled":
             lines.append(f"{name:<44} continuous: compiled into the rollout, no per-step cost")
             continue
+        samples: list[float] = []
         for _ in range(repeats):
             traj = simulate(model, ctrl, Impulse(17.0))
-        us = traj.info.get("solve_us")
-        if us is not None:
-            lines.append(summary(f"{name}: solve time per sample", list(us * 1e-6), 1e-6, "us"))
+            if "solve_us" in traj.info:
+                # info is held over each control period: one value per sample
+                per = int(round(ctrl.period_s / traj.meta["record_dt"]))
+                samples.extend(traj.info["solve_us"][:-1:per] * 1e-6)
+        if samples:
+            lines.append(summary(f"{name}: solve time per sample", samples, 1e-6, "us"))
     return lines
 
 
