@@ -2,6 +2,7 @@
 
 from lab.disturbances import Impulse, Push
 from lab.failure import FailureCriteria
+from lab.human import compare_human
 from lab.imperfections import Actuation, Sensing, perturbed
 from lab.models import Model, build_model, double_pendulum, planar_biped
 from lab.params import ChainParams, Link
@@ -21,6 +22,7 @@ __all__ = [
     "Push",
     "Trajectory",
     "build_model",
+    "compare_human",
     "double_pendulum",
     "planar_biped",
     "read_cases",
