@@ -271,8 +271,9 @@ def table(names=tuple(STUDIES), variants=VARIANTS) -> pd.DataFrame:
 
 
 def plot(result: dict, path) -> None:
-    """Figs. 13/14 as one PNG: operating points of model (dashed) and robot, the two
-    CoPs against the foot, and the CM (robot, model, the model's desired CM)."""
+    """Figs. 13/14 as one PNG: the operating points of model (dashed) and robot (x,
+    then z), the tracking errors, the two CoPs against the foot, and the CM (robot,
+    model, and the model's desired CM of Eq. 14)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -280,21 +281,26 @@ def plot(result: dict, path) -> None:
 
     tr = result["trajectory"]
     info = tr.info
-    fig, axes = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
-    ax = axes[0]
-    for p, color in zip(POINTS, ("C0", "C1", "C2", "C3")):
-        ax.plot(tr.t, info[f"robot_{p}_m"], color=color, label=f"robot {p}")
-        ax.plot(tr.t, info[f"model_{p}_m"], color=color, ls="--", label=f"model {p}")
-    ax.set_ylabel("operating point [m]")
-    ax.legend(ncol=4, fontsize=7)
-    ax = axes[1]
+    fig, axes = plt.subplots(5, 1, figsize=(7, 11), sharex=True)
+    colors = dict(zip(POINTS, ("C0", "C1", "C2", "C3")))
+    for ax, axis in zip(axes[:2], ("x", "z")):
+        for p in (f"hip_{axis}", f"head_{axis}"):
+            ax.plot(tr.t, info[f"robot_{p}_m"], color=colors[p], label=f"robot {p}")
+            ax.plot(tr.t, info[f"model_{p}_m"], color=colors[p], ls="--", label=f"model {p}")
+        ax.set_ylabel(f"operating point {axis} [m]")
+        ax.legend(ncol=2, fontsize=7)
+    for p in POINTS:
+        axes[2].plot(tr.t, 1e3 * info[f"e_{p}_m"], color=colors[p], label=f"e {p}")
+    axes[2].set_ylabel("P_m - P_r [mm]")
+    axes[2].legend(ncol=4, fontsize=7)
+    ax = axes[3]
     ax.plot(tr.t, tr.cop, color="k", label="robot CoP")
     ax.plot(tr.t, info["model_cop_m"], color="g", label="model CoP")
     for edge in FOOT_M:
         ax.axhline(edge, color="r", lw=0.8, ls=":")
     ax.set_ylabel("CoP [m]")
     ax.legend(fontsize=8)
-    ax = axes[2]
+    ax = axes[4]
     ax.plot(tr.t, tr.com[:, 0], color="k", label="robot CM x")
     ax.plot(tr.t, info["model_com_x_m"], color="g", label="model CM x")
     ax.plot(tr.t, info["model_cm_des_m"], color="g", ls=":", label="model desired CM (Eq. 14)")
@@ -305,3 +311,32 @@ def plot(result: dict, path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def main(argv=None) -> int:
+    """``python -m studies.model_tracking [--variants] [--out DIR]``: print the two
+    studies' numbers (with ``--variants``, every reading of :data:`VARIANTS`), and
+    write their plots and the table to ``DIR``."""
+    import argparse
+    from pathlib import Path
+
+    ap = argparse.ArgumentParser(prog="python -m studies.model_tracking", description=main.__doc__)
+    ap.add_argument("--variants", action="store_true", help="run every variant too")
+    ap.add_argument("--out", default=None, help="folder for table.csv and <study>.png")
+    args = ap.parse_args(argv)
+    variants = VARIANTS if args.variants else {"paper": {}}
+    df = table(variants=variants)
+    with pd.option_context("display.width", 200, "display.max_columns", 100):
+        print(df.set_index(["study", "variant"]).T.to_string())
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        df.to_csv(out / "table.csv", index=False)
+        for name in STUDIES:
+            plot(run(name), out / f"{name}.png")
+        print(f"wrote {out}/table.csv and the plots")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
