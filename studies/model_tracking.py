@@ -98,22 +98,24 @@ def trial(
     robot_inertia: str = "table",
     model_inertia: str = "fitted",
     shift_model_foot: bool = False,
+    hip_x_m: float = 0.0,
     t_final: float = T_FINAL_S,
     dt: float = 1e-4,
     **params,
 ):
     """One tracking trial -> (trajectory, controller, x0).  ``shift_model_foot`` (not
     in the paper) moves the model's CoP limits by :func:`cm_offset_m`, so that the
-    robot's CoP, which sits that far ahead of the model's, keeps inside the foot."""
+    robot's CoP, which sits that far ahead of the model's, keeps inside the foot.
+    ``hip_x_m``: the start posture's hip position ahead of the ankle
+    (:func:`controllers.tracking.bent_knee_posture`; the leg inertia is lumped there)."""
     robot = robot_model(robot_inertia)
-    x0 = bent_knee_posture(robot.params)
-    ctrl = make_controller(robot, disturbance, reaches_model, model_inertia=model_inertia, **params)
+    x0 = bent_knee_posture(robot.params, hip_x_m=hip_x_m)
+    params = {"model_inertia": model_inertia, "fit_posture": x0, **params}
+    ctrl = make_controller(robot, disturbance, reaches_model, **params)
     if shift_model_foot:
         off = cm_offset_m(ctrl, x0)
         foot = (FOOT_M[0] - off, FOOT_M[1] - off)
-        ctrl = make_controller(
-            robot, disturbance, reaches_model, model_inertia=model_inertia, foot_m=foot, **params
-        )
+        ctrl = make_controller(robot, disturbance, reaches_model, foot_m=foot, **params)
     tr = simulate(robot, ctrl, disturbance, t_final=t_final, dt=dt, x0=x0, criteria=criteria())
     return tr, ctrl, x0
 
