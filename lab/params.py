@@ -130,8 +130,9 @@ def double_pendulum_params(
 
 # Table III of the paper (the CMU lab biped): tibia, femur, torso.  The table gives
 # one inertia per link and no reference point.  We read it as the inertia about the
-# link's centre of mass, with the centre of mass mid-link; that is 4.5x (tibia),
-# 3.7x (femur) and 2.3x (torso) a uniform rod's m L^2 / 12.  ``inertia='rod'``
+# link's centre of mass, with the centre of mass mid-link; that is 4.54x (tibia),
+# 4.52x (femur) and 9.07x (torso) a uniform rod's m L^2 / 12 (read about the base
+# joint instead, 1.13x, 1.13x and 2.27x a rod's m L^2 / 3).  ``inertia='rod'``
 # selects uniform rods instead, so the effect of the reading can be measured.
 TABLE_III = (
     ("tibia", 10.4024, 0.3810, 0.570853),

@@ -30,9 +30,11 @@ def test_every_controller_balances_a_5Ns_push_deterministically(name, models):
     model = models.setdefault(key, controllers.default_model(name))
     ctrl = controllers.make(name, model)
     assert ctrl.kind in ("continuous", "sampled")
-    a = lab.simulate(model, ctrl, lab.Impulse(5.0))
+    # a controller may need its own start state and criteria (the biped's bent knees)
+    trial = getattr(ctrl, "default_trial", dict)()
+    a = lab.simulate(model, ctrl, lab.Impulse(5.0), **trial)
     assert a.recovered, f"{name}: {a.failure} {a.failure_detail}"
-    b = lab.simulate(model, ctrl, lab.Impulse(5.0))
+    b = lab.simulate(model, ctrl, lab.Impulse(5.0), **trial)
     np.testing.assert_array_equal(a.q, b.q)
     np.testing.assert_array_equal(a.tau, b.tau)
 
