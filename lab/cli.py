@@ -281,8 +281,9 @@ def build_parser(modules=CLI_MODULES) -> argparse.ArgumentParser:
     )
     mi.add_argument("--resolution", type=float, default=0.1, metavar="NS", help="[N s] (0.1)")
     mi.add_argument("--low", type=float, default=0.0, metavar="NS", help="[N s] bracket (0)")
-    mi.add_argument("--high", type=float, default=40.0, metavar="NS", help="[N s] bracket (40)")
-    mi.add_argument("--probes", type=int, default=9, help="coarse probes (9)")
+    # The defaults are paper-fig6's, so its stored probes serve this command too.
+    mi.add_argument("--high", type=float, default=30.0, metavar="NS", help="[N s] bracket (30)")
+    mi.add_argument("--probes", type=int, default=7, help="coarse probes (7)")
     mi.add_argument("--link", type=int, default=-1, help="pushed link (-1: the top one)")
     mi.add_argument("--at-frac", type=float, default=0.5, help="point along the link (0.5)")
     mi.add_argument("--foot", type=float, nargs=2, default=(-0.1, 0.1), metavar=("LO", "HI"))

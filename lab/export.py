@@ -102,16 +102,18 @@ def write_study(study, table: pd.DataFrame, folder: Path, stats, store, latex=No
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     table.to_csv(folder / "table.csv", index=False)
-    (folder / "table.md").write_text(to_markdown(table))
-    want_latex = study.output.latex if latex is None else latex
-    if want_latex:
-        (folder / "table.tex").write_text(to_latex(table))
-    files = ["table.csv", "table.md"] + (["table.tex"] if want_latex else [])
+    files = ["table.csv"]
     if study.output.trajectories:
         files += write_trajectories(table, folder / "trajectories", store)
     from lab import plots
 
     files += [p.name for p in plots.make_plots(study, table, store, folder)]
+    # After the plots, so that a plot's failure note reaches the Markdown.
+    (folder / "table.md").write_text(to_markdown(table))
+    files.append("table.md")
+    if study.output.latex if latex is None else latex:
+        (folder / "table.tex").write_text(to_latex(table))
+        files.append("table.tex")
     manifest = {
         "study": study.name,
         "title": study.title,

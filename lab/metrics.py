@@ -4,6 +4,12 @@ Every metric is a plain float (or bool / str) with its unit in its name, so that
 row of metrics is JSON and a column of a tidy table.  A metric that does not apply
 is NaN (``solve_us_*`` for a continuous controller, ``settle_time_s`` for a trial
 that never settles).
+
+For a failed trial, peaks, effort and solver statistics are taken **up to the
+failure** (the recorded sample at ``failure_time_s`` included): after the foot
+rotates or the model falls, the flat-foot model no longer describes the robot, and
+the simulated motion beyond that point (a CoP of hundreds of metres as the normal
+force vanishes) says nothing about the controller.
 """
 
 from __future__ import annotations
@@ -72,14 +78,18 @@ def trajectory_metrics(
     criteria = criteria or FailureCriteria()
     t, q, v, tau = traj.t, traj.q, traj.v, traj.tau
     mon = traj.monitor or {}
+    cop, f_normal, info = traj.cop, traj.f_normal, traj.info
+    if traj.failure_time is not None:
+        n = int(np.searchsorted(t, traj.failure_time, side="right"))  # samples up to it
+        t, q, v, tau, cop, f_normal = (a[:n] for a in (t, q, v, tau, cop, f_normal))
+        mon = {k: a[:n] for k, a in mon.items()}
+        info = {k: a[:n] for k, a in info.items()}
     if "cop_min" in mon and "cop_max" in mon:
         # Per-step extremes: the simulator checks every step, so the peak does too.
         max_cop = peak_abs(np.concatenate([mon["cop_min"], mon["cop_max"]]))
     else:
-        max_cop = peak_abs(traj.cop)
-    min_normal = (
-        _f(np.min(mon["f_normal_min"])) if "f_normal_min" in mon else _f(np.min(traj.f_normal))
-    )
+        max_cop = peak_abs(cop)
+    min_normal = _f(np.min(mon["f_normal_min"])) if "f_normal_min" in mon else _f(np.min(f_normal))
     out: dict = {
         "survived": bool(traj.recovered),
         "failure": traj.failure or "",
@@ -95,18 +105,25 @@ def trajectory_metrics(
         out[f"max_tau{i}_Nm"] = peak_abs(tau[:, i])
     for i, r in enumerate(torque_rate_peaks(t, tau, period_s)):
         out[f"max_dtau{i}_Nmps"] = _f(r)
-    out["settle_time_s"] = settle_time(t, q, v, criteria.rest_angle_rad, criteria.rest_rate_rads)
+    out["settle_time_s"] = (
+        settle_time(t, q, v, criteria.rest_angle_rad, criteria.rest_rate_rads)
+        if traj.failure is None
+        else math.nan
+    )
     # Control effort: integral of sum_i tau_i^2 over the trial (trapezoid) [N^2 m^2 s].
     sq = (np.asarray(tau, dtype=float) ** 2).sum(axis=1)
     out["effort_N2m2s"] = _f(np.sum(0.5 * (sq[1:] + sq[:-1]) * np.diff(t))) if len(t) > 1 else 0.0
-    out.update(solver_stats(traj.info, t, period_s))
+    out.update(solver_stats(info, t, period_s, whole=len(t) == len(traj.t)))
     return out
 
 
-def solver_stats(info: dict, t, period_s: float | None) -> dict:
+def solver_stats(info: dict, t, period_s: float | None, whole: bool = True) -> dict:
     """``solve_us_p50/p95/max`` over the control samples, and the counts of samples
     whose solve failed (``solver_fail_count``) or fell back (``fallback_count``).
-    NaN where the controller reports no solve time."""
+    NaN where the controller reports no solve time.
+
+    The simulator holds each sample's info over its period, and the last record
+    (at t_final) repeats the last sample: ``whole`` says the arrays end there."""
     out = {
         "solve_us_p50": math.nan,
         "solve_us_p95": math.nan,
@@ -117,10 +134,9 @@ def solver_stats(info: dict, t, period_s: float | None) -> dict:
     if "solve_us" not in info:
         return out
     us = np.asarray(info["solve_us"], dtype=float)
-    # The simulator holds each sample's info over its period; take one value per sample.
     if period_s and len(t) > 1:
         stride = max(1, int(round(period_s / (t[1] - t[0]))))
-        pick = slice(None, -1 if len(us) > stride else None, stride)
+        pick = slice(0, len(us) - 1 if whole and len(us) > 1 else len(us), stride)
     else:
         pick = slice(None)
     us = us[pick]

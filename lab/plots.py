@@ -12,6 +12,8 @@ Figs. 5, 6 and 9, and a sweep view.
 from __future__ import annotations
 
 import math
+import re
+import warnings
 from pathlib import Path
 
 import matplotlib
@@ -75,7 +77,7 @@ def plot_bars(table: pd.DataFrame, path: Path, title: str = "") -> Path:
     ax.set_title(title or "Maximum push before foot rotation / falling", fontsize=10)
     ax.legend(fontsize=8, loc="upper left")
     top = np.nanmax(np.concatenate([ours, paper, np.asarray(bound, dtype=float), [1.0]]))
-    ax.set_ylim(0, 1.15 * top)
+    ax.set_ylim(0, 1.3 * top)  # room for the legend above the bars and the bound
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -83,10 +85,18 @@ def plot_bars(table: pd.DataFrame, path: Path, title: str = "") -> Path:
 
 
 def _series(frame: pd.DataFrame, prefix: str, suffix: str) -> list[str]:
-    return sorted(
-        (c for c in frame.columns if c.startswith(prefix) and c.endswith(suffix)),
-        key=lambda c: int(c[len(prefix) : -len(suffix)]),
-    )
+    """Columns ``<prefix><joint index><suffix>`` (``q0_rad``, ``tau1_Nm``), by joint;
+    info columns such as ``tau_d0_Nm`` do not match."""
+    pat = re.compile(rf"^{re.escape(prefix)}(\d+){re.escape(suffix)}$")
+    found = [(int(m.group(1)), c) for c in frame.columns if (m := pat.match(c))]
+    return [c for _, c in sorted(found)]
+
+
+def push_label(row) -> str:
+    """ "23 N s impulse" or "205 N for 0.1 s" for a table row."""
+    if row.get("disturbance") == "push":
+        return f"{row['force_N']:g} N for {row['duration_s']:g} s"
+    return f"{row['impulse_Ns']:g} N s impulse"
 
 
 def _joint_name(i: int, n: int) -> str:
@@ -167,43 +177,56 @@ def plot_sweep(table: pd.DataFrame, path: Path, title: str, foot=(-0.1, 0.1)) ->
     return path
 
 
+def _slug(*parts) -> str:
+    text = "_".join(str(p) for p in parts)
+    return "".join(ch if ch.isalnum() or ch in "-.=" else "_" for ch in text)
+
+
 def make_plots(study, table: pd.DataFrame, store, folder: Path) -> list[Path]:
-    """The plots ``study.output.plots`` asks for, written into ``folder``."""
-    folder = Path(folder)
-    foot = tuple(dict(study.failure)["foot_m"])
+    """The plots ``study.output.plots`` asks for, written into ``folder``.  A plot
+    that fails is skipped with a warning (and the table's notes say so): the table
+    and the store are the results, a plot only shows them."""
     out = []
     for kind in study.output.plots:
-        if kind == "bars":
-            out.append(plot_bars(table, folder / "max_impulse.png", study.title))
-        elif kind == "sweep":
-            out.append(plot_sweep(table, folder / "sweep.png", study.title, foot))
-        elif kind == "response":
-            for _, row in table.iterrows():
+        try:
+            out += _plots_of_kind(kind, study, table, store, Path(folder))
+        except Exception as err:  # noqa: BLE001
+            msg = f"plot {kind!r} failed: {type(err).__name__}: {err}"
+            warnings.warn(msg, stacklevel=2)
+            table.attrs.setdefault("notes", []).append(msg)
+    return out
+
+
+def _plots_of_kind(kind, study, table, store, folder) -> list[Path]:
+    foot = tuple(dict(study.failure)["foot_m"])
+    out = []
+    if kind == "bars":
+        out.append(plot_bars(table, folder / "max_impulse.png", study.title))
+    elif kind == "sweep":
+        out.append(plot_sweep(table, folder / "sweep.png", study.title, foot))
+    elif kind == "response":
+        for _, row in table.iterrows():
+            frame = store.trajectory(row["case_key"]) if row["case_key"] else None
+            if frame is None:
+                continue
+            name = _slug("response", row["controller"], row["variant"], f"{row['impulse_Ns']:g}Ns")
+            outcome = "recovered" if _survived(row["survived"]) else f"failed: {row['failure']}"
+            title = f"{row['controller']} ({row['variant']}): {push_label(row)}, {outcome}"
+            out.append(plot_response(frame, folder / f"{name}.png", title, foot))
+    elif kind == "compare":
+        for impulse, g in table.groupby("impulse_Ns", sort=True):
+            what = push_label(g.iloc[0])
+            frames = {}
+            for _, row in g.iterrows():
                 frame = store.trajectory(row["case_key"]) if row["case_key"] else None
-                if frame is None:
-                    continue
-                name = f"response_{row['controller']}_{row['variant']}_{row['impulse_Ns']:g}Ns.png"
-                outcome = "recovered" if _survived(row["survived"]) else f"failed: {row['failure']}"
-                title = (
-                    f"{row['controller']} ({row['variant']}): {row['impulse_Ns']:g} N s impulse, "
-                    f"{outcome}"
-                )
-                out.append(plot_response(frame, folder / name, title, foot))
-        elif kind == "compare":
-            for impulse, g in table.groupby("impulse_Ns", sort=True):
-                frames = {}
-                for _, row in g.iterrows():
-                    frame = store.trajectory(row["case_key"]) if row["case_key"] else None
-                    if frame is not None:
-                        lab = (
-                            row["controller"]
-                            if row["variant"] == "default"
-                            else (f"{row['controller']} {row['variant']}")
-                        )
-                        frames[lab] = frame
-                if frames:
-                    title = f"{study.title}: {impulse:g} N s impulse"
-                    out.append(
-                        plot_compare(frames, folder / f"compare_{impulse:g}Ns.png", title, foot)
+                if frame is not None:
+                    lab = (
+                        row["controller"]
+                        if row["variant"] == "default"
+                        else (f"{row['controller']} {row['variant']}")
                     )
+                    frames[lab] = frame
+            if frames:
+                title = f"{study.title}: {what}"
+                out.append(plot_compare(frames, folder / f"compare_{impulse:g}Ns.png", title, foot))
     return out

@@ -627,12 +627,38 @@ def _model_params(spec: ModelSpec):
 
 
 def resolved_controller_params(study: Study, c: ControllerSpec) -> dict:
-    """The controller's parameters as built: the study's foot (``[failure] foot_m``)
-    is passed to every controller that takes ``foot_m`` and does not set it, so a
-    controller and the failure check always agree on the foot."""
+    """The controller's parameters as built, every default written out (so that two
+    descriptions of the same controller are one case, and a case records what ran).
+
+    The study's foot (``[failure] foot_m``) is passed to every controller that takes
+    ``foot_m`` and does not set it, so a controller and the failure check always agree
+    on the foot."""
     import controllers
 
-    params = params_dict(c.params)
-    if "foot_m" in controllers.parameters(c.name) and "foot_m" not in params:
+    given = params_dict(c.params)
+    params = {}
+    for k, default in controllers.parameters(c.name).items():
+        plain = _json_plain(default)
+        if plain is not _NOT_JSON:
+            params[k] = plain
+    for k, v in given.items():
+        # 1 and 1.0 are one gain: an integer where the default is a float becomes a float.
+        if isinstance(params.get(k), float) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        params[k] = v
+    if "foot_m" in controllers.parameters(c.name) and "foot_m" not in given:
         params["foot_m"] = list(params_dict(study.failure)["foot_m"])
     return params
+
+
+_NOT_JSON = object()
+
+
+def _json_plain(value):
+    """``value`` as JSON-able data (tuples become lists), or ``_NOT_JSON``."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if isinstance(value, (list, tuple)):
+        out = [_json_plain(v) for v in value]
+        return _NOT_JSON if any(v is _NOT_JSON for v in out) else out
+    return _NOT_JSON

@@ -149,6 +149,31 @@ def test_metrics_on_a_synthetic_trajectory():
     assert math.isnan(m["solve_us_p50"])
 
 
+def test_metrics_of_a_failed_trial_stop_at_the_failure():
+    # After the failure the flat-foot model no longer holds: a CoP of 50 m as the
+    # normal force vanishes must not become the trial's peak.
+    t = np.linspace(0.0, 1.0, 11)  # 0.1 s samples
+    cop = np.where(t <= 0.5, 0.1, 50.0)
+    traj = SimpleNamespace(
+        t=t,
+        q=np.zeros((11, 2)),
+        v=np.zeros((11, 2)),
+        tau=np.column_stack([np.where(t <= 0.5, 1.0, 1e4), np.zeros(11)]),
+        cop=cop,
+        f_normal=np.full(11, 600.0),
+        info={},
+        monitor={"cop_min": cop[:-1], "cop_max": cop[:-1], "f_normal_min": np.full(10, 600.0)},
+        recovered=False,
+        failure="cop",
+        failure_time=0.5,
+        failure_detail="",
+    )
+    m = metrics.trajectory_metrics(traj)
+    assert m["max_cop_m"] == 0.1 and m["max_tau0_Nm"] == 1.0
+    assert m["effort_N2m2s"] == pytest.approx(0.5, rel=1e-12)  # 1 N m squared over 0.5 s
+    assert math.isnan(m["settle_time_s"]) and m["failure"] == "cop"
+
+
 def test_solver_stats_take_one_value_per_control_sample():
     # Period 10 ms, records every 1 ms: each sample's info is held over 10 records.
     per_sample = np.arange(1.0, 101.0)  # 100 samples: 1..100 us

@@ -236,3 +236,17 @@ def test_paper_K_LQR_matches_the_gain_from_its_Q_and_R():
     model = double_pendulum(m["m1_kg"], m["m2_kg"], m["L1_m"], m["L2_m"])
     K = lqr_gain(model, d["lqr"]["Q_diag"], d["lqr"]["R_diag"])
     np.testing.assert_allclose(K, np.array(d["lqr"]["K_LQR"]), rtol=1e-3)
+
+
+def test_defaults_are_written_out_so_equal_controllers_are_one_case(tmp_path):
+    a = load_text(tmp_path, MINIMAL.replace('"lqr"', '"copr"'))
+    b = load_text(
+        tmp_path,
+        MINIMAL.replace('"lqr"', '"copr"')
+        + "params = { cm_reading = 'least_norm', k_CoP = 100 }\n",
+    )
+    pa = S.resolved_controller_params(a, a.controllers[0])
+    pb = S.resolved_controller_params(b, b.controllers[0])
+    assert pa == pb
+    assert pa["k_CoP"] == 100.0 and isinstance(pb["k_CoP"], float)
+    assert pa["foot_m"] == [-0.1, 0.1]
