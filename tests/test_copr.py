@@ -11,16 +11,6 @@ RNG = np.random.default_rng(11)
 
 
 @pytest.fixture(scope="module")
-def dip():
-    return lab.double_pendulum()
-
-
-@pytest.fixture(scope="module")
-def copr(dip):
-    return controllers.make("copr", dip)
-
-
-@pytest.fixture(scope="module")
 def fig5(dip, copr):
     """Fig. 5: the response to a 23 Ns impulse at the middle of the torso."""
     return lab.simulate(dip, copr, lab.Impulse(23.0))

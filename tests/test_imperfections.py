@@ -27,21 +27,6 @@ class Constant:
         return Command(u=self.u)
 
 
-@pytest.fixture(scope="module")
-def dip():
-    return lab.double_pendulum()
-
-
-@pytest.fixture(scope="module")
-def copr(dip):
-    return controllers.make("copr", dip)
-
-
-@pytest.fixture(scope="module")
-def lqr(dip):
-    return controllers.make("lqr", dip)
-
-
 def test_no_imperfection_is_the_ideal_trial_exactly(dip, copr):
     ideal = lab.simulate(dip, copr, lab.Impulse(17.0))
     same = lab.simulate(dip, copr, lab.Impulse(17.0), sensing=Sensing(), actuation=Actuation())

@@ -46,21 +46,6 @@ class SampledLQR:
         return Command(u=-self.K @ x, info={"t_sample_s": t})
 
 
-@pytest.fixture(scope="module")
-def dip():
-    return lab.double_pendulum()
-
-
-@pytest.fixture(scope="module")
-def lqr(dip):
-    return controllers.make("lqr", dip)
-
-
-@pytest.fixture(scope="module")
-def copr(dip):
-    return controllers.make("copr", dip)
-
-
 def energy_drift(model, dt):
     x0 = np.array([0.1, -0.2, 0.0, 0.0])
     tr = lab.simulate(model, Passive(model), None, t_final=0.6, dt=dt, x0=x0, record_dt=dt)

@@ -1,0 +1,116 @@
+"""Robustness results (issue 7): the analytic ankle-strategy push limit, push maps,
+and the ranking of controllers under each imperfection beside the ideal case.
+
+The studies themselves are ordinary TOML studies (``studies/robust-*.toml``) run by
+:mod:`lab.runner`; the imperfections enter through their ``[sensing]``,
+``[actuation]`` and ``[plant]`` sections (:mod:`lab.imperfections`).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+
+def lip_push_limit_N(duration_s, mass_kg: float, com_height_m: float, foot_m: float, g=9.81):
+    """The largest constant force [N] of duration T at the centre of mass of a linear
+    inverted pendulum that the ankle strategy alone can stop without a step.
+
+    With the CoP held at the foot's edge ``d`` during the push, the capture point
+    ``xi = x + x'/w`` obeys ``xi' = w (xi - d) + F / (m w)``; it must end at or behind
+    ``d``, which gives ``F_max(T) = m g d / (z_c (1 - exp(-w T)))``, ``w = sqrt(g / z_c)``.
+    As ``T -> 0``, ``F_max T -> m w d``, the impulse limit (21.9 N s for Fig. 4).
+    """
+    T = np.asarray(duration_s, dtype=float)
+    w = math.sqrt(g / com_height_m)
+    return mass_kg * g * foot_m / (com_height_m * (1.0 - np.exp(-w * T)))
+
+
+def lip_reference(model, foot_m: float = 0.1) -> dict:
+    """The linear inverted pendulum matched to ``model`` at upright rest."""
+    z_c = float(model.com([0.0] * model.nq)[1])
+    m = model.total_mass_kg
+    w = math.sqrt(model.g / z_c)
+    return {"mass_kg": m, "com_height_m": z_c, "foot_m": foot_m, "impulse_limit_Ns": m * w * foot_m}
+
+
+def plot_push_map(table: pd.DataFrame, path: str | Path, model=None, title: str = "") -> Path:
+    """One survival region per controller (force x duration) on the same axes, the
+    linear inverted pendulum's ankle-strategy curve drawn for reference."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(7.0, 4.8))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    groups = list(table.groupby(["controller", "variant"], sort=True))
+    for i, ((ctrl, variant), df) in enumerate(groups):
+        label = ctrl if variant == "default" else f"{ctrl} ({variant})"
+        grid = df.pivot_table(index="force_N", columns="duration_s", values="survived")
+        F, T = np.meshgrid(grid.index.to_numpy(), grid.columns.to_numpy(), indexing="ij")
+        color = colors[i % len(colors)]
+        ax.contourf(T, F, grid.to_numpy(float), levels=[0.5, 1.5], colors=[color], alpha=0.12)
+        ax.contour(T, F, grid.to_numpy(float), levels=[0.5], colors=[color], linewidths=1.8)
+        ax.plot([], [], color=color, lw=1.8, label=label)
+    if model is not None:
+        ref = lip_reference(model)
+        T = np.geomspace(table["duration_s"].min(), table["duration_s"].max(), 200)
+        ax.plot(
+            T,
+            lip_push_limit_N(T, ref["mass_kg"], ref["com_height_m"], ref["foot_m"]),
+            "k--",
+            lw=1.2,
+            label="LIP ankle strategy, m g d / (z_c (1 - e^{-wT}))",
+        )
+    ax.set_xscale("log")
+    ax.set_xlabel("push duration [s]")
+    ax.set_ylabel("push force [N]")
+    ax.set_ylim(0, float(table["force_N"].max()))
+    ax.set_title(title or "survival region per controller (inside the curve: recovered)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def ranking(tables: dict[str, pd.DataFrame], ideal: pd.DataFrame | None = None) -> pd.DataFrame:
+    """The largest survivable impulse of every controller under every imperfection
+    (one row per study, controller and imperfection), beside its ideal value, ranked
+    within each imperfection (1 = survives the largest push)."""
+    rows = []
+    ideal_by = {}
+    if ideal is not None:
+        for _, r in ideal.iterrows():
+            ideal_by[r["controller"]] = r["max_impulse_Ns"]
+    for name, df in tables.items():
+        if "max_impulse_Ns" not in df:
+            continue
+        for _, r in df.iterrows():
+            rows.append(
+                {
+                    "study": name,
+                    "imperfection": r["variant"].split(" / ")[-1]
+                    if " / " in str(r["variant"])
+                    else r["variant"],
+                    "controller": r["controller"],
+                    "max_impulse_Ns": r["max_impulse_Ns"],
+                    "ideal_max_impulse_Ns": ideal_by.get(r["controller"], math.nan),
+                }
+            )
+    out = pd.DataFrame(rows)
+    if out.empty:
+        return out
+    out["fraction_of_ideal"] = out["max_impulse_Ns"] / out["ideal_max_impulse_Ns"]
+    out["rank"] = (
+        out.groupby(["study", "imperfection"])["max_impulse_Ns"]
+        .rank(ascending=False, method="min")
+        .astype(int)
+    )
+    return out.sort_values(["study", "imperfection", "rank", "controller"]).reset_index(drop=True)
