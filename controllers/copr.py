@@ -105,13 +105,16 @@ class CoPRegulator:
         q0, _ = split_state(np.asarray(x0, float), self.model.nq)
         return self.model.bias(q0, np.zeros(self.model.nq))
 
-    def reference_torque(self, q, v, x):
-        """tau_d = tau_LQR + tau_CM, Eq. (6), with tau_CM of Eq. (4)."""
+    def reference_torque(self, q, v, x, x_CM_des=None):
+        """tau_d = tau_LQR + tau_CM, Eq. (6), with tau_CM of Eq. (4).  ``x_CM_des``
+        (a number or an expression, such as Eq. (14)'s output) overrides
+        ``x_CM_des_m``."""
         fn = self.model.fn
         M = fn.M(q)
         N = fn.N(q, v)
         com, dcom, Jx, _, dJx_v, _ = fn.com(q, v)
-        e = dJx_v + self.k_CMp * (com[0] - self.x_CM_des_m) + self.k_CMd * dcom[0]
+        x_des = self.x_CM_des_m if x_CM_des is None else x_CM_des
+        e = dJx_v + self.k_CMp * (com[0] - x_des) + self.k_CMd * dcom[0]
         if self.cm_reading == "printed":
             tau_cm = N - ca.mtimes(M, _pinv_row(Jx)) * e
         else:
@@ -133,13 +136,14 @@ class CoPRegulator:
         lo, hi = self.foot_m
         return star, ca.fmin(ca.fmax(star, lo), hi)
 
-    def terms(self, x, z) -> dict:
+    def terms(self, x, z, x_CM_des=None) -> dict:
         """Every term of Fig. 3 at state ``x`` and torque ``z``: tau_d (Eq. 6),
         CoP* and CoP^d, D, E, F (Eq. 8), u_CoP (Eq. 9), u_posture (Eq. 10) and
-        u (Eq. 7).  Works on CasADi expressions and on numbers alike."""
+        u (Eq. 7).  Works on CasADi expressions and on numbers alike; ``x_CM_des``
+        overrides the desired CM position (see :meth:`reference_torque`)."""
         q, v = split_state(x, self.model.nq)
         tau = z
-        tau_d = self.reference_torque(q, v, x)
+        tau_d = self.reference_torque(q, v, x, x_CM_des)
         star, cop_d = self.desired_cop(q, v, tau, tau_d)
         D, E, F = self.model.fn.cop_rate_terms(q, v, tau)
         cop = self.model.fn.cop(q, v, tau)
@@ -161,8 +165,8 @@ class CoPRegulator:
             u=u_cop + u_posture,  # Eq. (7)
         )
 
-    def law(self, x, z) -> Law:
-        t = self.terms(x, z)
+    def law(self, x, z, x_CM_des=None) -> Law:
+        t = self.terms(x, z, x_CM_des)
         info = {"cop_star_m": t["cop_star"], "cop_des_m": t["cop_des"]}
         for i in range(self.model.nq):
             info[f"tau_d{i}_Nm"] = t["tau_d"][i]

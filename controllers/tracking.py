@@ -54,7 +54,6 @@ Choices the paper leaves open are parameters:
 
 from __future__ import annotations
 
-import copy
 import math
 
 import casadi as ca
@@ -345,13 +344,6 @@ class ModelTracking:
         tau_m = self.copr.initial_state(np.concatenate([qm, vm]))
         return np.concatenate([qm, vm, tau_m, [0.0, 0.0]])
 
-    def model_copr(self, x_cm_des):
-        """The model's CoP regulator with desired CM ``x_cm_des`` (Eq. 14's output),
-        which may be an expression: a shallow copy with only that attribute changed."""
-        c = copy.copy(self.copr)
-        c.x_CM_des_m = x_cm_des
-        return c
-
     def law(self, x, z) -> Law:
         n = self.model.nq
         q, v = split_state(x, n)
@@ -359,7 +351,7 @@ class ModelTracking:
         cm_des = -self.Ki * cm_int  # Eq. (14)
 
         # the model: CoP regulator (Eqs. 2-10) and forward dynamics, push included
-        copr_law = self.model_copr(cm_des).law(ca.vertcat(qm, vm), tau_m)
+        copr_law = self.copr.law(ca.vertcat(qm, vm), tau_m, x_CM_des=cm_des)
         forces = self._model_force(clock)
         Q_m = ca.DM.zeros(2, 1)
         f_m = 0

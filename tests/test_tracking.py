@@ -177,12 +177,12 @@ def test_tracking_error_obeys_eq12(robot, x0, small_push):
 
 
 def test_model_regulator_takes_its_desired_cm_as_an_expression(ki0):
-    """Eq. (14) feeds an expression into copr's x_CM_des; the copy must act exactly
+    """Eq. (14) feeds an expression into copr's desired CM; the law must act exactly
     like a regulator built with that number."""
     ref = CoPRegulator(ki0.tracked, x_CM_des_m=0.03)
     x = ca.DM([0.05, 0.2, -0.3, 0.4])
     z = ca.DM([-20.0, 15.0])
-    a = np.array(ki0.model_copr(ca.DM(0.03)).law(x, z).zdot)
+    a = np.array(ki0.copr.law(x, z, x_CM_des=ca.DM(0.03)).zdot)
     b = np.array(ref.law(x, z).zdot)
     np.testing.assert_allclose(a, b, rtol=1e-12)
     assert ki0.copr.x_CM_des_m == 0.0  # the original is untouched
