@@ -358,3 +358,60 @@ def measured_chunk(step, nx: int, n_ch: int, k: int, owner, key):
     return _cached(
         owner, ("mchunk", key, k), lambda: _chunked(step, nx, n_ch, k, ["y", "u", "act"])
     )
+
+
+def measured_samples(model, controller, dt, n_ch, n_sub, k, n_delay, fd, lagged, period_s):
+    """The imperfect path of a continuous controller as one Function per control
+    sample, to be chained with ``mapaccum``: the delay line, the noise and the
+    finite-difference rates of :class:`lab.imperfections.Measurement`, compiled.
+
+    ``sample(aug, noise, act, fx, p, W, at) -> aug_next, X, monitor, y`` with
+    ``aug = [x; z; tau_a; delay line (n_delay states); previous measured q]``; ``fx``
+    and ``p`` are the sample's ``n_sub`` steps; ``X`` the records at the sample's start
+    and after each of its first ``n_sub / k - 1`` chunks.
+    """
+    step, _, _ = measured(model, controller, dt, n_ch, lagged)
+    pair = owner(controller, model)
+    key = ("measured", dt, n_ch, lagged)
+    n, nx = model.nq, model.nx
+    nxs = nx + controller.nz + (model.nu if lagged else 0)
+    chunk = measured_chunk(step, nxs, n_ch, k, pair, key)
+
+    def build():
+        _, jump, _ = plant(model, dt, n_ch)
+        aug = ca.MX.sym("aug", nxs + n_delay * nx + n)
+        noise = ca.MX.sym("noise", nx)
+        act = ca.MX.sym("act", 2 * model.nu + 1)
+        fx = ca.MX.sym("fx", n_ch, n_sub)
+        p = ca.MX.sym("p", n_ch, n_sub)
+        W = ca.MX.sym("W", n, n_ch)
+        at = ca.MX.sym("at", n_ch)
+        xs = aug[:nxs]
+        buf = aug[nxs : nxs + n_delay * nx]
+        q_prev = aug[nxs + n_delay * nx :]
+        # an impulse on the sample instant is seen at once (as in lab.simulate)
+        x_post = jump(xs[:nx], p[:, 0], W, at)
+        xs_post = ca.vertcat(x_post, xs[nx:])
+        p_rest = ca.horzcat(ca.MX.zeros(n_ch, 1), p[:, 1:])
+        if n_delay:
+            y = buf[:nx] + noise
+            buf_next = ca.vertcat(buf[nx:], x_post)
+        else:
+            y = x_post + noise
+            buf_next = buf
+        q_next = q_prev
+        if fd:
+            y = ca.vertcat(y[:n], (y[:n] - q_prev) / period_s)
+            q_next = y[:n]
+        roll = chunk.mapaccum(n_sub // k)
+        Xc, mon = roll(xs_post, y, ca.MX.zeros(model.nu), act, fx, p_rest, W, at)
+        X = ca.horzcat(xs_post, Xc[:, :-1]) if n_sub // k > 1 else xs_post
+        return ca.Function(
+            "measured_sample",
+            [aug, noise, act, fx, p, W, at],
+            [ca.vertcat(Xc[:, -1], buf_next, q_next), X, mon, y],
+            ["aug", "noise", "act", "fx", "p", "W", "at"],
+            ["aug_next", "X", "monitor", "y"],
+        )
+
+    return _cached(pair, ("msample", key, n_sub, k, n_delay, fd, period_s), build)

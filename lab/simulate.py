@@ -296,6 +296,13 @@ def _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k, dt):
     return X, tau, mon, info
 
 
+# Continuous controllers under imperfect sensing run as one compiled rollout over the
+# control samples (lab.rollout.measured_samples), about 7x faster than the Python
+# loop below; False runs the same trial through that loop, which the tests use as
+# an independent second implementation.
+COMPILED_MEASUREMENT = True
+
+
 def _run_imperfect(model, controller, x0, fx, p, W, at, dt, record_dt, sensing, actuation):
     """Sampled measurement, imperfect sensing and actuation (:mod:`lab.imperfections`).
 
@@ -336,6 +343,27 @@ def _run_imperfect(model, controller, x0, fx, p, W, at, dt, record_dt, sensing, 
     chunk = rollout.measured_chunk(step, nxs, n_ch, k, owner, key)
     meas = Measurement(sensing, model.nq, period, x_before=x0)
     _, jump, _ = rollout.plant(model, dt, n_ch)
+    if continuous and COMPILED_MEASUREMENT and n_steps % n_sub == 0:
+        return _run_imperfect_compiled(
+            model,
+            controller,
+            x0,
+            fx,
+            p,
+            W,
+            at,
+            dt,
+            record_dt,
+            meas,
+            act,
+            lagged,
+            n_sub,
+            k,
+            out_fn,
+            info_names,
+            owner,
+            key,
+        )
 
     # the robot stood still at x0 before the trial: controller and actuator start there
     z0 = np.asarray(controller.initial_state(x0), float).ravel() if continuous else np.zeros(0)
@@ -390,5 +418,77 @@ def _run_imperfect(model, controller, x0, fx, p, W, at, dt, record_dt, sensing, 
     info["_cop"], info["_fn"], info["_ft"] = (np.array(o).ravel() for o in out[1:4])
     info["_com"] = np.array(out[4]).T
     tau = np.array(out[0]).T
+    X, tau, mon, info = _decimate(X, tau, mon, info, r)
+    return None, X, tau, mon, info, k * r
+
+
+def _run_imperfect_compiled(
+    model,
+    controller,
+    x0,
+    fx,
+    p,
+    W,
+    at,
+    dt,
+    record_dt,
+    meas,
+    act,
+    lagged,
+    n_sub,
+    k,
+    out_fn,
+    info_names,
+    owner,
+    key,
+):
+    """:func:`_run_imperfect` for a continuous controller, with no Python per sample."""
+    n_steps = fx.shape[1]
+    n_samples = n_steps // n_sub
+    per = n_sub // k
+    nq, nx = model.nq, model.nx
+    s = meas.s
+    sample = rollout.measured_samples(
+        model,
+        controller,
+        dt,
+        W.shape[1],
+        n_sub,
+        k,
+        meas.n_delay,
+        s.velocity == "finite_difference",
+        lagged,
+        meas.T,
+    )
+    # the same draws, in the same order, as Measurement.observe
+    noise = np.empty((nx, n_samples))
+    for j in range(n_samples):
+        noise[:nq, j] = meas.rng.normal(0.0, 1.0, nq) * s.noise_q_rad
+        noise[nq:, j] = meas.rng.normal(0.0, 1.0, nq) * s.noise_v_radps
+    z0 = np.asarray(controller.initial_state(x0), float).ravel()
+    hold = np.clip(model.bias(x0[:nq], np.zeros(nq)), -act[: model.nu], act[: model.nu])
+    aug0 = np.concatenate(
+        [x0, z0, hold if lagged else np.zeros(0), np.tile(x0, meas.n_delay), x0[:nq]]
+    )
+    roll = rollout.mapped_accum(
+        sample, n_samples, owner, ("msample", key, n_sub, k, meas.n_delay, s.velocity)
+    )
+    aug, Xs, mon, Y = (np.array(a) for a in roll(aug0, noise, act, fx, p, W, at))
+    X = np.hstack([Xs, aug[: Xs.shape[0], -1:]])
+    Y = np.hstack([np.repeat(Y, per, axis=1), Y[:, -1:]])
+    n_rec = X.shape[1] - 1
+    U = np.zeros((model.nu, n_rec + 1))
+    outputs = rollout.mapped(out_fn, n_rec + 1, owner, ("mout", key))
+    out = outputs(X, Y, U, act, _at_records(fx, k), W, at)
+    info = {name: np.array(o).ravel() for name, o in zip(info_names, out[5:])}
+    for i in range(nx):
+        info[f"y{i}"] = Y[i]
+    info["_cop"], info["_fn"], info["_ft"] = (np.array(o).ravel() for o in out[1:4])
+    info["_com"] = np.array(out[4]).T
+    tau = np.array(out[0]).T
+    r = 1
+    k_out = _record_stride(n_steps, dt, record_dt)
+    if k_out % k == 0:
+        r = k_out // k
     X, tau, mon, info = _decimate(X, tau, mon, info, r)
     return None, X, tau, mon, info, k * r

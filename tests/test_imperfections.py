@@ -2,6 +2,7 @@
 none of them at all changes nothing."""
 
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -156,3 +157,38 @@ def test_bad_imperfections(make, match):
 def test_delay_must_be_whole_periods(dip, copr):
     with pytest.raises(ValueError, match="delay_s = 0.0025"):
         lab.simulate(dip, copr, None, sensing=Sensing(delay_s=0.0025))
+
+
+@pytest.mark.parametrize(
+    "sensing, actuation, push",
+    [
+        (
+            Sensing(noise_q_rad=1e-3, noise_v_radps=1e-2, seed=3, delay_s=0.004),
+            Actuation(lag_s=0.005, torque_rate_limit_Nmps=5000.0, torque_limit_Nm=400.0),
+            lab.Impulse(12.0),
+        ),
+        (
+            Sensing(velocity="finite_difference", noise_q_rad=1e-4),
+            Actuation(control_period_s=2e-3),
+            lab.Impulse(8.0, t=0.0105),
+        ),
+        (Sensing(delay_s=0.01), None, lab.Push(100.0, 0.1)),
+    ],
+)
+def test_compiled_measurement_equals_the_python_loop(
+    dip, copr, monkeypatch, sensing, actuation, push
+):
+    """Two implementations of the imperfect trial: the compiled one (delay line and
+    noise inside a CasADi rollout) and the Python loop over control samples."""
+    sim = sys.modules["lab.simulate"]  # lab.simulate is also the function's name
+    fast = lab.simulate(dip, copr, push, t_final=2.0, sensing=sensing, actuation=actuation)
+    monkeypatch.setattr(sim, "COMPILED_MEASUREMENT", False)
+    slow = lab.simulate(dip, copr, push, t_final=2.0, sensing=sensing, actuation=actuation)
+    # the same arithmetic in the same order: equal to the last bit
+    np.testing.assert_array_equal(fast.x, slow.x)
+    np.testing.assert_array_equal(fast.tau, slow.tau)
+    for key in fast.monitor:
+        np.testing.assert_array_equal(fast.monitor[key], slow.monitor[key])
+    assert fast.info.keys() == slow.info.keys()
+    for key in fast.info:
+        np.testing.assert_array_equal(fast.info[key], slow.info[key])
