@@ -249,9 +249,9 @@ def make_executor(jobs: int | None = None, scheduler: str | None = None):
             ) from None
         client = Client(scheduler)
         try:
-            n = len(client.scheduler_info().get("workers", {}))
-            label = f"dask.distributed at {scheduler} ({n} workers)"
-            yield client.get_executor(pure=False), label, max(4, 2 * n)
+            threads = client.nthreads()  # {worker address: threads}
+            label = f"dask.distributed at {scheduler} ({len(threads)} workers)"
+            yield client.get_executor(pure=False), label, max(4, 2 * sum(threads.values()))
         finally:
             client.close()
         return
@@ -306,7 +306,12 @@ class Search:
             self._bracket()
             if self.done:
                 return []
-        return [k for k in [(self.lo + self.hi) // 2] if k not in self.results]
+        mid = (self.lo + self.hi) // 2
+        while mid in self.results and not self.done:  # known already: apply it
+            self.lo, self.hi = (mid, self.hi) if self.results[mid] else (self.lo, mid)
+            self._check_done()
+            mid = (self.lo + self.hi) // 2
+        return [] if self.done else [mid]
 
     def _bracket(self) -> None:
         fails = [k for k in self.probes if not self.results[k]]
@@ -374,7 +379,10 @@ def bisect(spec: S.SearchSpec, survives: Callable[[float], bool]) -> Search:
     searches over something other than the simulator."""
     s = Search(spec)
     while not s.done:
-        for k in s.wanted():
+        wanted = s.wanted()
+        if not wanted and not s.done:
+            raise RuntimeError(f"search stalled: {s.summary()}")
+        for k in wanted:
             s.feed(k, survives(s.value(k)))
     return s
 
@@ -503,7 +511,6 @@ class _Driver:
         if rec is not None:
             if key not in self.known:
                 self.stats.from_store += 1
-                self.bar.update(1)
             self.known[key] = rec
             self.ready.append((cb, rec))
             return
@@ -522,6 +529,7 @@ class _Driver:
         while True:
             while self.ready:
                 cb, rec = self.ready.popleft()
+                self.bar.update(1)  # one per request answered, stored or computed
                 cb(rec)
             self.store.commit()
             self._fill()
@@ -560,7 +568,6 @@ class _Driver:
         # Decode what was stored, so a fresh result equals a resumed one bit for bit.
         rec = self.store.get(key)
         self.known[key] = rec
-        self.bar.update(1)
         for cb in self.waiters.pop(key, []):
             self.ready.append((cb, rec))
 
@@ -619,7 +626,7 @@ def plan_and_run(
         st = r.study
         estimate += len(st.controllers) * (
             len(grid_disturbances(st)) if st.search is None else Search(st.search).estimate()
-        )
+        ) + int(st.bound.enabled and has_bound)
     bar = tqdm(total=estimate, disable=not progress, unit="case", desc="cases", leave=True)
     drv = _Driver(executor, store, bar, window)
     drv.stats.fingerprint = fingerprint
@@ -664,6 +671,13 @@ def plan_and_run(
                 _advance(drv, st, c, search, row, base, rank)
     drv.run()
     bar.close()
+    for r in runs:
+        for c, search, _ in r.searches:
+            if not search.done:  # a bug, never a result: say so rather than tabulate it
+                raise RuntimeError(
+                    f"study {r.study.name!r}: the search of {c.name} ({c.variant}) stopped "
+                    f"unfinished: {search.summary()}"
+                )
 
     tables = {}
     for r in runs:

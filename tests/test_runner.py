@@ -244,6 +244,49 @@ def test_a_second_run_takes_every_case_from_the_store(serial_search):
     assert set(cases["role"]) == {"probe"}
 
 
+class Interrupted(Exception):
+    pass
+
+
+class StopAfter(cf.Executor):
+    """In-process, but the run dies (as if killed) when case ``n + 1`` is submitted."""
+
+    def __init__(self, n):
+        self.n = n
+
+    def submit(self, fn, /, desc):
+        if self.n == 0:
+            raise Interrupted
+        self.n -= 1
+        fut = cf.Future()
+        fut.set_result(fn(desc))
+        return fut
+
+
+def test_an_interrupted_search_resumes_without_redoing_probes(serial_search, tmp_path):
+    st, table, stats, _ = serial_search
+    with pytest.raises(Interrupted):
+        runner.run_studies([st], out=tmp_path, executor=StopAfter(9), window=1)
+    assert len(lab.read_cases(tmp_path)) == 9
+    tables, resumed = runner.run_studies([st], out=tmp_path, jobs=1)
+    assert resumed.from_store == 9 and resumed.computed == stats.computed - 9
+    assert runner.table_equal(table, tables["small"], ignore=KEY)
+
+
+def test_workers_build_each_continuous_controller_once(serial_search):
+    st, _, _, _ = serial_search
+    c = st.controllers[0]
+    desc = {
+        **runner._base_desc(st, c, "test"),
+        "disturbance": runner._dist_desc(st, impulse_Ns=1.0),
+    }
+    runner.run_case(desc)
+    key = runner.case_key({"model": desc["model"], "controller": desc["controller"]})
+    n, obj = len(runner._CONTROLLERS), runner._CONTROLLERS[key]
+    runner.run_case({**desc, "disturbance": runner._dist_desc(st, impulse_Ns=2.0)})
+    assert len(runner._CONTROLLERS) == n and runner._CONTROLLERS[key] is obj
+
+
 def test_process_pool_gives_the_serial_table_bit_for_bit(serial_search, tmp_path):
     st, table, _, _ = serial_search
     tables, stats = runner.run_studies([st], out=tmp_path, jobs=2)
