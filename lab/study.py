@@ -6,8 +6,26 @@ Every key of a study file is known here; an unknown key or a bad value is a
 checks that need the controller registry (names, parameter names and values) are in
 :func:`check_runnable`, which the runner calls before it starts.
 
-The schema (every key; defaults in brackets) is in the README and in
-:data:`SCHEMA_HELP`; the shipped studies in ``studies/`` use it.
+The schema, every key with its default (the README has the same table)::
+
+    [study]       name (file stem), title (name), description ("")
+    [model]       builder ("double_pendulum" | "planar_biped"), params ({}: the
+                  builder's keywords, e.g. m1, m2, L1, L2, c1, c2, I1, I2)
+    [simulation]  t_final_s (5.0; another value needs note), dt_s (1e-4),
+                  record_dt_s (1e-3), note ("")
+    [failure]     foot_m ([-0.1, 0.1]), cop_tol_m (1e-3), min_normal_N (0.0),
+                  max_joint_rad (pi/2), torso_above_horizontal (true),
+                  rest_angle_rad (0.05), rest_rate_rads (0.1), friction (absent: none)
+    [disturbance] kind ("impulse" | "push"), link (-1), at_frac (0.5), t_s (0.0),
+                  impulse_Ns (list or {start, stop, step}; not with [search]),
+                  force_N, duration_s (push: lists or grids, every pair is a case)
+    [search]      low_Ns (0.0), high_Ns (30.0), resolution_Ns (0.1), probes (7)
+    [bound]       enabled (false), params ({}: keywords of lab.recoverability_bound)
+    [[controller]] name (required), variant ("default" or the params as k=v),
+                  params ({}), paper (name, if data/paper.toml has it), sweep ({}:
+                  lists of values, one variant per combination)
+    [output]      trajectories (false), trajectory_dt_s (0.01), latex (false),
+                  plots ([]: "bars", "response", "compare", "sweep")
 """
 
 from __future__ import annotations
@@ -112,9 +130,9 @@ class SearchSpec:
     check that survival is monotone in the impulse)."""
 
     low_Ns: float = 0.0
-    high_Ns: float = 40.0
+    high_Ns: float = 30.0
     resolution_Ns: float = 0.1
-    probes: int = 9
+    probes: int = 7
 
 
 @dataclass(frozen=True)
@@ -400,9 +418,9 @@ def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> 
         q = _Table(data["search"], "[search] ", file)
         search = SearchSpec(
             low_Ns=q.number("low_Ns", 0.0, nonneg=True),
-            high_Ns=q.number("high_Ns", 40.0, positive=True),
+            high_Ns=q.number("high_Ns", 30.0, positive=True),
             resolution_Ns=q.number("resolution_Ns", 0.1, positive=True),
-            probes=q.number("probes", 9, integer=True),
+            probes=q.number("probes", 7, integer=True),
         )
         top.used.add("search")
         q.finish()
