@@ -1,5 +1,6 @@
 """balance-lab: humanoid balance controllers compared, after Stephens (IROS 2007)."""
 
+from lab.bound import BoundResult, recoverability_bound
 from lab.disturbances import Impulse, Push
 from lab.failure import FailureCriteria
 from lab.human import compare_human
@@ -12,6 +13,7 @@ from lab.store import read_cases
 
 __all__ = [
     "Actuation",
+    "BoundResult",
     "Sensing",
     "perturbed",
     "ChainParams",
@@ -26,6 +28,7 @@ __all__ = [
     "double_pendulum",
     "planar_biped",
     "read_cases",
+    "recoverability_bound",
     "run_studies",
     "run_study",
     "simulate",

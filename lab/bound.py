@@ -1,0 +1,891 @@
+"""The physical recoverability bound: the largest push any controller could recover from.
+
+:func:`recoverability_bound` solves one nonlinear program (CasADi + IPOPT)::
+
+    maximize    P                                        [N s], the impulse itself
+    over        P and a joint trajectory q(t), 0 <= t <= T
+    subject to  q(0) = 0,  v(0+) = M^-1 J_p^T (P, 0)      impulse at the point p, at rest
+                q(T) = 0,  v(T) = 0                       back at upright rest
+                tau = M(q) q'' + N(q, q')                  Eq. (1), solved for tau
+                lo F_normal <= -tau_0 <= hi F_normal       Eq. (5): CoP in the foot
+                F_normal = m (z_CM'' + g) >= F_min          Eq. (5)'s denominator: no lift
+                |f_t| <= mu F_normal, f_t = m x_CM''        optional friction cone (Eq. 3)
+                |q_i| <= max_joint_rad, |sum q| <= pi/2     the simulator's failure thresholds
+                |tau_i| <= tau_max_i, i >= 1                the stated hip-torque limit
+
+The impulse jump is the simulator's (:mod:`lab.rollout`): ``v+ = M^-1 J_p^T (P, 0)``.
+By default the state constraints are :class:`lab.failure.FailureCriteria`'s thresholds
+(foot, ``min_normal_N``, ``max_joint_rad``, torso above horizontal), so the bound and
+the controllers are judged by one rule.
+
+Discretization ("spline with inverse dynamics")
+-----------------------------------------------
+The horizon ``[0, T]`` is cut into ``intervals`` equal intervals of length ``h``.  On
+interval ``k``, with ``s = (t - t_k) / h`` in ``[0, 1]``, each free joint angle is a
+polynomial of ``degree`` p::
+
+    q(s) = q_k + h v_k s + sum_{j=2..p} c_kj s^j
+
+and ``(q, v)`` are continuous at the knots (the motion is C1; the acceleration, and so
+the torque, may jump at a knot, as a sampled controller's does).  For the default
+p = 3 these are cubic Hermite splines.  The torque is not a decision variable: it is
+Eq. (1) solved for ``tau`` along the polynomial, so the dynamics hold exactly at every
+instant, not only at grid points, and the optimal torque history replayed in the
+simulator reproduces the motion up to the replay's own hold error (see
+:class:`TorqueReplay`).  The path constraints are imposed at ``points_per_interval``
+Chebyshev-Gauss-Lobatto points of each interval (both ends included, so both one-sided
+limits at every knot are checked).
+
+Between the constraint points the optimizer can and does hide violations: on 30
+intervals with 3 points per interval it reports 44.7 N s with the normal force at
+-5200 N between the points.  So after each solve the constraints are evaluated at
+``check_per_interval`` + 1 evenly spaced points of every interval; where a scaled row
+(forces and moments in units of m g, torques in units of their limit, angles in
+radians) exceeds ``check_tol`` = 1e-3, the worst such point of that interval is added
+as a constraint point and the NLP is solved again from its last solution (at most
+``refine_rounds`` times).  The result reports what the dense check still sees.
+
+Defaults: T = 3 s, 240 intervals (12.5 ms), p = 3, 7 points per interval; one solve
+for the Fig. 4 model takes 12-19 s on the lab's 2-core machine.  Refinement (Fig. 4,
+impulse at the torso middle, foot +-0.1 m, no friction limit, hip limit 1000 N m,
+cold starts; ``balance-lab bound --intervals 30 --refine``)::
+
+    intervals   p = 3 (7 points)          p = 4 (9 points)
+       30       24.839                    25.801
+       60       25.765  (+3.7 %)          26.060  (+1.0 %)
+      120       26.115  (+1.4 %)          26.210  (+0.57 %)
+      240       26.199  (+0.32 %)         26.274  (+0.24 %)
+      480       26.250  (+0.20 %)
+
+It converges from below, at roughly first order in h (h^0.7 for p = 3 at the finest
+grids), like the scratch version's constant-torque collocation, not flat: the optimum
+has bang-bang hip torque, a hip riding on its +-pi/2 limit and free-fall arcs, whose
+switching times the fixed grid can only approximate.  Extrapolating gives ~26.33 N s,
+0.5 % above the default's 26.20 N s.  Two things that do not work: letting the
+interval lengths be free (the optimizer stretches intervals and hides violations
+between the points: 40-90 N s) and a fixed mesh graded toward both ends (its long
+middle intervals do the same).
+
+The optimum (no friction limit) ends its push phase in free fall: F_normal = 0 with
+f_t != 0 on short arcs, so it needs unbounded friction; with a friction cone the
+bound is lower (``friction=1.0``: 25.9 N s).  With the hip torque unbounded the
+optimal hip torque grows as the grid is refined (1891, 2924 N m at 120, 240 intervals)
+and the problem has no proper optimum, so a hip-torque limit is part of the default:
+``HIP_TORQUE_LIMIT_NM`` = 1000 N m, 2.5x the 400 N m that ``copr`` uses at its largest
+survivable push, so it does not bind for the controllers compared.  The bound depends
+on it mildly (240 intervals: 400 N m -> 26.03, 1000 -> 26.20, 2000 -> 26.27 N s).
+
+IPOPT finds a local optimum: the bound is the best recovery found, a lower estimate
+of the true supremum up to the discretization.
+
+Like :mod:`lab.models`, this is a builder: the NLP's symbols are created here.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import pandas as pd
+
+from lab.failure import FailureCriteria
+from lab.params import check_positive
+
+HIP_TORQUE_LIMIT_NM = 1000.0  # [N m] default limit on every joint above the ankle
+DEFAULT_HORIZON_S = 3.0  # [s] long enough to come back to rest: e^(-w T) ~ 3e-4 for w = 2.7/s
+DEFAULT_INTERVALS = 240
+DEFAULT_DEGREE = 3
+CHECK_PER_INTERVAL = 20
+CHECK_TOL = 1e-3  # scaled constraint excess that makes a dense point a constraint point
+REFINE_ROUNDS = 3  # dense check: evenly spaced sub-intervals per interval
+
+
+# --------------------------------------------------------------------------------------
+# Discretization and result
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Discretization:
+    """The grid of :func:`recoverability_bound` (see the module docstring)."""
+
+    horizon_s: float
+    intervals: int
+    degree: int
+    points_per_interval: int
+
+    def __post_init__(self) -> None:
+        check_positive("horizon_s", self.horizon_s)
+        if int(self.intervals) < 2:
+            raise ValueError(f"intervals = {self.intervals!r} is not allowed: it must be >= 2")
+        if int(self.degree) < 3:
+            raise ValueError(
+                f"degree = {self.degree!r} is not allowed: it must be >= 3 (a C1 piecewise "
+                "polynomial needs at least cubics to have a free acceleration)"
+            )
+        if int(self.points_per_interval) < 2:
+            raise ValueError(
+                f"points_per_interval = {self.points_per_interval!r} is not allowed: it must "
+                "be >= 2 (both ends of each interval are constraint points)"
+            )
+
+    @property
+    def h_s(self) -> float:
+        """Mean interval length [s]."""
+        return self.horizon_s / self.intervals
+
+    @property
+    def knots_s(self) -> np.ndarray:
+        return np.linspace(0.0, self.horizon_s, self.intervals + 1)
+
+    @property
+    def nodes(self) -> np.ndarray:
+        """Chebyshev-Gauss-Lobatto points in [0, 1] where path constraints are imposed."""
+        m = self.points_per_interval
+        return 0.5 * (1.0 - np.cos(np.pi * np.arange(m) / (m - 1)))
+
+    def describe(self) -> str:
+        return (
+            f"C1 piecewise polynomials of degree {self.degree} on {self.intervals} intervals "
+            f"of {1e3 * self.h_s:.1f} ms over {self.horizon_s:g} s, torque from Eq. (1), path "
+            f"constraints at {self.points_per_interval} Chebyshev-Gauss-Lobatto points per "
+            "interval"
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class BoundResult:
+    """What :func:`recoverability_bound` found.
+
+    ``impulse_Ns`` is the bound.  The optimal trajectory is sampled densely
+    (``check_per_interval`` samples per interval) in ``t, q, v, tau, cop, f_normal,
+    f_tangent``; :meth:`state_at` evaluates it at any time.  ``max_*`` are measured on
+    that dense grid, between the constraint points too.
+    """
+
+    impulse_Ns: float
+    success: bool
+    status: str
+    iterations: int
+    wall_time_s: float
+    discretization: Discretization
+    t: np.ndarray
+    q: np.ndarray
+    v: np.ndarray
+    tau: np.ndarray
+    cop: np.ndarray
+    f_normal: np.ndarray
+    f_tangent: np.ndarray
+    friction_needed: float  # max |f_t| / f_n over the dense grid
+    min_normal_N: float  # min F_normal over the dense grid
+    max_cop_violation_m: float  # largest distance of the CoP outside the foot (0 if inside)
+    max_torque_ratio: float  # max |tau_i| / tau_max_i over limited joints (0 if none)
+    max_scaled_violation: float  # largest scaled constraint excess on the dense grid
+    options: dict[str, Any]
+    knots: dict[str, np.ndarray] = field(repr=False)  # q_k, v_k, c_kj of the polynomials
+    model: Any = field(repr=False)
+
+    @property
+    def v0(self) -> np.ndarray:
+        """Joint rates just after the impulse."""
+        return self.knots["S"] @ self.knots["V"][:, 0]
+
+    def state_at(self, t) -> dict[str, np.ndarray]:
+        """q, v, a, tau, f_tangent, f_normal, cop at times ``t`` (shape (len(t), ...))."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        d = self.discretization
+        q, v, a = _evaluate_polynomials(self.knots, d, t)
+        out = _inverse_dynamics_numeric(self.model, q, v, a)
+        return {"t": t, "q": q, "v": v, "a": a, **out}
+
+    def to_frame(self) -> pd.DataFrame:
+        """The dense optimal trajectory as a tidy DataFrame with unit-suffixed columns."""
+        cols: dict[str, np.ndarray] = {"t_s": self.t}
+        for i in range(self.q.shape[1]):
+            cols[f"q{i}_rad"] = self.q[:, i]
+        for i in range(self.v.shape[1]):
+            cols[f"v{i}_radps"] = self.v[:, i]
+        for i in range(self.tau.shape[1]):
+            cols[f"tau{i}_Nm"] = self.tau[:, i]
+        cols["cop_m"] = self.cop
+        cols["f_normal_N"] = self.f_normal
+        cols["f_tangent_N"] = self.f_tangent
+        return pd.DataFrame(cols)
+
+    def summary(self) -> str:
+        o = self.options
+        mu = "none" if o["friction"] is None else f"{o['friction']:g}"
+        return "\n".join(
+            [
+                f"model {o['model']}, impulse at link {o['disturbance_point'][0]} "
+                f"at {o['disturbance_point'][1]:g}, foot {o['foot_m']} m, friction {mu}, "
+                f"hip locked {o['hip_locked']}, torque limits {o['torque_limit_Nm']} N m",
+                f"discretization: {self.discretization.describe()}",
+                f"solver: IPOPT {self.status} after {self.iterations} iterations, "
+                f"{self.wall_time_s:.2f} s wall",
+                f"dense check ({o['check_per_interval']} sub-intervals, "
+                f"{o['added_points']} points added in {o['refine_rounds_used']} rounds): "
+                f"largest scaled excess {self.max_scaled_violation:.1e}, "
+                f"friction needed max|f_t/f_n| = {self.friction_needed:.3f}, "
+                f"min F_normal = {self.min_normal_N:.1f} N, CoP outside foot by at most "
+                f"{1e3 * self.max_cop_violation_m:.3f} mm, max |tau|/limit = "
+                f"{self.max_torque_ratio:.3f}",
+            ]
+        )
+
+
+# --------------------------------------------------------------------------------------
+# Polynomials and the pointwise physics (Eqs. 1, 3, 5)
+# --------------------------------------------------------------------------------------
+def _poly_eval(Q, V, C, h, s, xp=np):
+    """q, v, a on one interval at local times ``s`` (array) for knots ``Q, V`` (nf,) and
+    coefficients ``C`` (p-1, nf).  Works on numpy arrays; see :func:`_poly_points` for
+    the CasADi version."""
+    p = C.shape[0] + 1
+    s = np.asarray(s)[:, None]
+    q = Q[None, :] + h * V[None, :] * s
+    v = np.repeat(V[None, :], len(s), axis=0).astype(float)
+    a = np.zeros_like(q)
+    for j in range(2, p + 1):
+        cj = C[j - 2][None, :]
+        q = q + cj * s**j
+        v = v + j * cj * s ** (j - 1) / h
+        a = a + j * (j - 1) * cj * s ** (j - 2) / h**2
+    return q, v, a
+
+
+def _evaluate_polynomials(knots, d: Discretization, t):
+    """q, v, a (len(t), nq) of the optimal motion at absolute times ``t``."""
+    S = knots["S"]
+    tk, hk = knots["t"], knots["h"]
+    k = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, d.intervals - 1)
+    s = (t - tk[k]) / hk[k]
+    nf = S.shape[1]
+    q = np.zeros((len(t), nf))
+    v = np.zeros_like(q)
+    a = np.zeros_like(q)
+    for kk in np.unique(k):
+        sel = k == kk
+        qq, vv, aa = _poly_eval(
+            knots["Q"][:, kk], knots["V"][:, kk], knots["C"][kk], hk[kk], s[sel]
+        )
+        q[sel], v[sel], a[sel] = qq, vv, aa
+    return q @ S.T, v @ S.T, a @ S.T
+
+
+def _physics_function(model) -> ca.Function:
+    """(q, v, a) -> tau, f_tangent, f_normal: Eq. (1) solved for tau, and the ground
+    reaction m x_CM'', m (z_CM'' + g) of Eqs. (3) and (5)."""
+    n = model.nq
+    q, v, a = ca.SX.sym("q", n), ca.SX.sym("v", n), ca.SX.sym("a", n)
+    tau = ca.mtimes(model.fn.M(q), a) + model.fn.N(q, v)
+    _, _, Jx, Jz, dJx_v, dJz_v = model.fn.com(q, v)
+    m = model.total_mass_kg
+    fx = m * (ca.mtimes(Jx, a) + dJx_v)
+    fz = m * (ca.mtimes(Jz, a) + dJz_v + model.g)
+    return ca.Function(
+        "inverse_dynamics", [q, v, a], [tau, fx, fz], ["q", "v", "a"], ["tau", "f_t", "f_n"]
+    )
+
+
+def _inverse_dynamics_numeric(model, q, v, a) -> dict[str, np.ndarray]:
+    f = _physics_function(model).map(q.shape[0])
+    tau, fx, fz = f(q.T, v.T, a.T)
+    tau, fx, fz = np.array(tau).T, np.array(fx).ravel(), np.array(fz).ravel()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cop = -tau[:, 0] / fz
+    return {"tau": tau, "f_tangent": fx, "f_normal": fz, "cop": cop}
+
+
+def impulse_velocity(model, disturbance_point=(-1, 0.5), free=None) -> np.ndarray:
+    """Joint rates after a unit horizontal impulse at ``disturbance_point`` from upright
+    rest, ``M^-1 J_p^T (1, 0)`` (as :mod:`lab.rollout` applies it).  With joints locked
+    (``free`` the indices of the others) the impulse acts on the locked chain:
+    ``S (S^T M S)^-1 S^T J_p^T (1, 0)`` with ``S`` selecting the free joints."""
+    link, at = disturbance_point
+    n = model.nq
+    q0 = np.zeros(n)
+    J = model.point(q0, link=link, at=at)["J"]
+    M = model.mass_matrix(q0)
+    S = np.eye(n)[:, list(range(n) if free is None else free)]
+    Mr = S.T @ M @ S
+    return S @ np.linalg.solve(Mr, S.T @ J[0, :])
+
+
+# --------------------------------------------------------------------------------------
+# The bound
+# --------------------------------------------------------------------------------------
+def _torque_limits(model, torque_limit_Nm) -> list[float | None]:
+    n = model.nq
+    if torque_limit_Nm is None:
+        return [None] * n
+    if isinstance(torque_limit_Nm, (int, float)):
+        check_positive("torque_limit_Nm", torque_limit_Nm)
+        return [None] + [float(torque_limit_Nm)] * (n - 1)
+    lims = list(torque_limit_Nm)
+    if len(lims) != n:
+        raise ValueError(
+            f"torque_limit_Nm = {torque_limit_Nm!r} is not allowed: give one number, or "
+            f"{n} limits (None for unbounded), one per joint"
+        )
+    return [
+        None if x is None else check_positive(f"torque_limit_Nm[{i}]", x)
+        for i, x in enumerate(lims)
+    ]
+
+
+def _joint_ranges(model, joint_range_rad, criteria: FailureCriteria) -> list[tuple[float, float]]:
+    n = model.nq
+    default = (-criteria.max_joint_rad, criteria.max_joint_rad)
+    if joint_range_rad is None:
+        return [default] * n
+    rngs = list(joint_range_rad)
+    if len(rngs) != n:
+        raise ValueError(
+            f"joint_range_rad = {joint_range_rad!r} is not allowed: give {n} (lo, hi) pairs "
+            "(None for the failure criteria's default)"
+        )
+    out = []
+    for i, r in enumerate(rngs):
+        if r is None:
+            out.append(default)
+            continue
+        lo, hi = (float(x) for x in r)
+        if not lo < 0.0 < hi:
+            raise ValueError(
+                f"joint_range_rad[{i}] = {r!r} is not allowed: it must be (lo, hi) with "
+                "lo < 0 < hi (upright rest must be inside)"
+            )
+        out.append((max(lo, default[0]), min(hi, default[1])))
+    return out
+
+
+def recoverability_bound(
+    model,
+    disturbance_point: tuple[int, float] = (-1, 0.5),
+    foot: tuple[float, float] = (-0.1, 0.1),
+    *,
+    friction: float | None = None,
+    joint_range_rad: Sequence[tuple[float, float] | None] | None = None,
+    torque_limit_Nm: float | Sequence[float | None] | None = HIP_TORQUE_LIMIT_NM,
+    hip_locked: bool = False,
+    min_normal_N: float | None = None,
+    torso_above_horizontal: bool | None = None,
+    horizon_s: float = DEFAULT_HORIZON_S,
+    intervals: int = DEFAULT_INTERVALS,
+    degree: int = DEFAULT_DEGREE,
+    points_per_interval: int | None = None,
+    check_per_interval: int = CHECK_PER_INTERVAL,
+    check_tol: float = CHECK_TOL,
+    refine_rounds: int = REFINE_ROUNDS,
+    criteria: FailureCriteria | None = None,
+    warm_start: str | BoundResult | None = "copr",
+    warm_start_impulse_Ns: float = 15.0,
+    ipopt_options: dict | None = None,
+) -> BoundResult:
+    """The largest horizontal impulse [N s] at ``disturbance_point`` (link, fraction
+    along it; default the middle of the top link, as in Section III) from which some
+    torque history brings ``model`` from upright rest back to upright rest within
+    ``horizon_s`` while the CoP (Eq. 5) stays in ``foot`` and the foot stays down.
+
+    ``friction``: Coulomb coefficient of the cone ``|f_t| <= mu F_normal``; None (the
+    default, as in :class:`FailureCriteria`) leaves friction unlimited and reports the
+    ratio needed.  ``joint_range_rad``: per-joint (lo, hi), None entries (and the
+    default) are the failure criteria's ``+-max_joint_rad``.  ``torque_limit_Nm``: a
+    number limits every joint above the ankle (default ``HIP_TORQUE_LIMIT_NM``); a
+    sequence gives one limit per joint (None = unbounded; the ankle is bounded by the
+    CoP anyway); None removes all limits.  ``hip_locked``: weld the last joint (the
+    hip of the double pendulum and of the biped) at zero; the chain then rocks as one
+    rigid body and the hip torque is the weld's, unlimited.  ``min_normal_N`` and
+    ``torso_above_horizontal`` default to ``criteria``'s.
+
+    Grid: ``intervals``, ``degree``, ``points_per_interval`` (default ``2 degree + 1``;
+    module docstring).  After
+    each solve the constraints are evaluated at ``check_per_interval`` + 1 points of
+    every interval; where a scaled constraint row (units of m g for forces and
+    moments, of the limit for torques, radians for angles) is violated by more than
+    ``check_tol``, that point becomes a constraint point and the NLP is solved again
+    from its last solution, at most ``refine_rounds`` times.
+
+    ``warm_start``: ``"copr"`` (or any registered controller name) starts IPOPT from
+    that controller's simulated response to ``warm_start_impulse_Ns``; a
+    :class:`BoundResult` starts from that solution (any grid); None from rest.
+    """
+    t0 = time.perf_counter()
+    criteria = criteria or FailureCriteria()
+    lo_f, hi_f = (float(x) for x in foot)
+    if not (math.isfinite(lo_f) and math.isfinite(hi_f) and lo_f < 0.0 < hi_f):
+        raise ValueError(f"foot = {foot!r} is not allowed: it must be (lo, hi), lo < 0 < hi")
+    if friction is not None:
+        friction = check_positive("friction", friction)
+    min_normal = criteria.min_normal_N if min_normal_N is None else float(min_normal_N)
+    torso = (
+        criteria.torso_above_horizontal
+        if torso_above_horizontal is None
+        else bool(torso_above_horizontal)
+    )
+    link = model.check_link(disturbance_point[0])
+    at = float(disturbance_point[1])
+    if not 0.0 <= at <= 1.0:
+        raise ValueError(f"disturbance_point = {disturbance_point!r}: 'at' must lie in [0, 1]")
+    if points_per_interval is None:
+        points_per_interval = 2 * int(degree) + 1
+    d = Discretization(float(horizon_s), int(intervals), int(degree), int(points_per_interval))
+    check_positive("check_tol", check_tol)
+    n = model.nq
+    if hip_locked and n == 1:
+        raise ValueError("hip_locked = True is not allowed for a one-link model: it has no hip")
+    free = list(range(n - 1)) if hip_locked else list(range(n))
+    S = np.eye(n)[:, free]
+    limits = _torque_limits(model, torque_limit_Nm)
+    if hip_locked:
+        limits[n - 1] = None  # the weld carries whatever torque it must
+    ranges = _joint_ranges(model, joint_range_rad, criteria)
+    v_unit = impulse_velocity(model, (link, at), free)[free]
+    mg = model.total_mass_kg * model.g
+    path_fn, lbg_pt, ubg_pt = _path_function(
+        model, (lo_f, hi_f), friction, min_normal, limits, ranges, torso, mg
+    )
+    problem = _Problem(model, d, S, v_unit, path_fn, lbg_pt, ubg_pt, ipopt_options)
+
+    w0 = _initial_guess(model, d, free, warm_start, warm_start_impulse_Ns, v_unit)
+    extra = np.zeros((0, 2))  # (interval, s) of the points added by the dense check
+    iterations, rounds, lam = 0, 0, None
+    while True:
+        wv, stats, lam = problem.solve(w0, extra, lam)
+        iterations += int(stats.get("iter_count", 0))
+        knots = problem.knots(wv)
+        worst = _worst_dense_points(path_fn, lbg_pt, ubg_pt, knots, d, check_per_interval)
+        bad = worst[worst[:, 2] > check_tol]
+        if len(bad) == 0 or rounds >= refine_rounds or not stats["success"]:
+            break
+        extra = np.vstack([extra, bad[:, :2]])
+        w0, rounds = wv, rounds + 1
+
+    options = {
+        "model": model.name,
+        "disturbance_point": (link, at),
+        "foot_m": (lo_f, hi_f),
+        "friction": friction,
+        "joint_range_rad": ranges,
+        "torque_limit_Nm": limits,
+        "hip_locked": bool(hip_locked),
+        "min_normal_N": min_normal,
+        "torso_above_horizontal": torso,
+        "check_per_interval": int(check_per_interval),
+        "check_tol": float(check_tol),
+        "added_points": len(extra),
+        "refine_rounds_used": rounds,
+    }
+    dense = dense_check(model, knots, d, (lo_f, hi_f), limits, int(check_per_interval))
+    dense["max_scaled_violation"] = float(worst[:, 2].max()) if len(worst) else 0.0
+    return BoundResult(
+        impulse_Ns=float(wv[0]),
+        success=bool(stats["success"]),
+        status=str(stats["return_status"]),
+        iterations=iterations,
+        wall_time_s=time.perf_counter() - t0,
+        discretization=d,
+        options=options,
+        knots=knots,
+        model=model,
+        **dense,
+    )
+
+
+class _Problem:
+    """The NLP of the module docstring on one grid; :meth:`solve` takes the extra
+    constraint points as (interval, s) rows."""
+
+    def __init__(self, model, d, S, v_unit, path_fn, lbg_pt, ubg_pt, ipopt_options):
+        self.model, self.d, self.S = model, d, S
+        self.path_fn, self.lbg_pt, self.ubg_pt = path_fn, lbg_pt, ubg_pt
+        nf, N, p, h = S.shape[1], d.intervals, d.degree, d.h_s
+        self.nf = nf
+        self.P = ca.MX.sym("P")
+        Qk = ca.MX.sym("Q", nf, N + 1)
+        Vk = ca.MX.sym("V", nf, N + 1)
+        self.Ck = [ca.MX.sym(f"C{j}", nf, N) for j in range(2, p + 1)]
+        self.w = ca.vertcat(self.P, ca.vec(Qk), ca.vec(Vk), *[ca.vec(c) for c in self.Ck])
+        self.Q0, self.V0 = Qk[:, :N], Vk[:, :N]
+        # continuity of (q, v) at the knots, rest before the push, rest at T
+        q_end = self.Q0 + h * self.V0 + sum(self.Ck)
+        v_end = self.V0 + sum(j * self.Ck[j - 2] for j in range(2, p + 1)) / h
+        self.g_eq = ca.vertcat(
+            ca.vec(Qk[:, 1:] - q_end),
+            ca.vec((Vk[:, 1:] - v_end) * h),  # scaled to radians, like the q rows
+            Qk[:, 0],
+            (Vk[:, 0] - ca.DM(v_unit) * self.P) * h,
+            Qk[:, N],
+            Vk[:, N] * h,
+        )
+        # the regular constraint points: every interval at the same nodes
+        cols = [self._at(np.arange(N), np.full(N, s)) for s in d.nodes]
+        self.g_grid = self._path(*(ca.horzcat(*c) for c in zip(*cols)))
+        self.opts = {
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "print_time": False,
+            "ipopt.tol": 1e-8,
+            "ipopt.constr_viol_tol": 1e-9,
+            "ipopt.max_iter": 3000,
+        }
+        self.opts.update(ipopt_options or {})
+
+    def _at(self, k, s):
+        """(q, v, a) (nq, len(k)) of the polynomials of intervals ``k`` at ``s``."""
+        h, p = self.d.h_s, self.d.degree
+        k = [int(x) for x in k]
+        s = ca.repmat(ca.DM(np.asarray(s, dtype=float)).T, self.nf, 1)
+        Q0, V0 = self.Q0[:, k], self.V0[:, k]
+        C = [c[:, k] for c in self.Ck]
+        q = Q0 + h * V0 * s + sum(C[j - 2] * s**j for j in range(2, p + 1))
+        v = V0 + sum(j * C[j - 2] * s ** (j - 1) for j in range(2, p + 1)) / h
+        a = sum(j * (j - 1) * C[j - 2] * s ** (j - 2) for j in range(2, p + 1)) / h**2
+        Sd = ca.DM(self.S)
+        return ca.mtimes(Sd, q), ca.mtimes(Sd, v), ca.mtimes(Sd, a)
+
+    def _path(self, q, v, a):
+        return ca.vec(self.path_fn.map(q.size2())(q, v, a))
+
+    def solve(self, w0, extra, lam=None):
+        """Solve from ``w0``; ``lam = (lam_x, lam_g)`` of a previous solve on a prefix of
+        these constraints warm-starts IPOPT's multipliers too."""
+        g = [self.g_eq, self.g_grid]
+        n_pts = self.d.intervals * self.d.points_per_interval
+        if len(extra):
+            g.append(self._path(*self._at(extra[:, 0], extra[:, 1])))
+            n_pts += len(extra)
+        n_eq = self.g_eq.size1()
+        lbg = np.concatenate([np.zeros(n_eq), np.tile(self.lbg_pt, n_pts)])
+        ubg = np.concatenate([np.zeros(n_eq), np.tile(self.ubg_pt, n_pts)])
+        nlp = {"x": self.w, "f": -self.P, "g": ca.vertcat(*g)}
+        opts = dict(self.opts)
+        args = {"x0": w0, "lbg": lbg, "ubg": ubg}
+        if lam is not None:
+            lam_g = np.zeros(len(lbg))
+            lam_g[: len(lam[1])] = lam[1]
+            args.update(lam_x0=lam[0], lam_g0=lam_g)
+            opts.update(
+                {
+                    "ipopt.warm_start_init_point": "yes",
+                    "ipopt.mu_init": 1e-6,
+                    "ipopt.warm_start_bound_push": 1e-9,
+                    "ipopt.warm_start_mult_bound_push": 1e-9,
+                }
+            )
+        solver = ca.nlpsol("bound", "ipopt", nlp, opts)
+        sol = solver(**args)
+        lam_out = (np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel())
+        return np.array(sol["x"]).ravel(), solver.stats(), lam_out
+
+    def knots(self, wv):
+        d = self.d
+        knots = _unpack(wv, self.nf, d.intervals, d.degree)
+        knots["S"] = self.S
+        knots["h"] = np.full(d.intervals, d.h_s)
+        knots["t"] = np.linspace(0.0, d.horizon_s, d.intervals + 1)
+        return knots
+
+
+def _worst_dense_points(path_fn, lbg, ubg, knots, d, per_interval):
+    """(interval, s, violation) of the worst of ``per_interval`` + 1 evenly spaced
+    points of each interval, violation = the largest scaled constraint excess."""
+    s = np.linspace(0.0, 1.0, per_interval + 1)
+    q, v, a = [], [], []
+    for k in range(d.intervals):
+        qq, vv, aa = _poly_eval(knots["Q"][:, k], knots["V"][:, k], knots["C"][k], d.h_s, s)
+        q.append(qq @ knots["S"].T)
+        v.append(vv @ knots["S"].T)
+        a.append(aa @ knots["S"].T)
+    q, v, a = np.vstack(q), np.vstack(v), np.vstack(a)
+    G = np.array(path_fn.map(q.shape[0])(q.T, v.T, a.T))  # (rows, points)
+    excess = np.maximum(lbg[:, None] - G, G - ubg[:, None]).max(axis=0)
+    excess = excess.reshape(d.intervals, per_interval + 1)
+    j = excess.argmax(axis=1)
+    return np.column_stack([np.arange(d.intervals), s[j], excess[np.arange(d.intervals), j]])
+
+
+def _path_function(model, foot, friction, min_normal, limits, ranges, torso, mg):
+    """One constraint point: (q, v, a) -> scaled constraint rows, with their bounds."""
+    n = model.nq
+    q, v, a = ca.SX.sym("q", n), ca.SX.sym("v", n), ca.SX.sym("a", n)
+    tau, fx, fz = _physics_function(model)(q, v, a)
+    lo, hi = foot
+    rows, lb, ub = [], [], []
+
+    def add(expr, lower, upper):
+        rows.append(expr)
+        lb.append(lower)
+        ub.append(upper)
+
+    # Eq. (5), multiplied out: lo F <= -tau_0 <= hi F (in units of the weight m g).
+    add((-tau[0] - hi * fz) / mg, -np.inf, 0.0)
+    add((lo * fz + tau[0]) / mg, -np.inf, 0.0)
+    add((fz - min_normal) / mg, 0.0, np.inf)
+    if friction is not None:
+        add((fx - friction * fz) / mg, -np.inf, 0.0)
+        add((-fx - friction * fz) / mg, -np.inf, 0.0)
+    for i, lim in enumerate(limits):
+        if lim is not None:
+            add(tau[i] / lim, -1.0, 1.0)
+    for i, (rlo, rhi) in enumerate(ranges):
+        add(q[i], rlo, rhi)
+    if torso:
+        add(ca.sum1(q), -math.pi / 2, math.pi / 2)
+    fn = ca.Function("path", [q, v, a], [ca.vertcat(*rows)], ["q", "v", "a"], ["g"])
+    return fn, np.array(lb), np.array(ub)
+
+
+def _unpack(wv, nf, N_int, p):
+    i = 1
+    Q = wv[i : i + nf * (N_int + 1)].reshape(N_int + 1, nf).T
+    i += nf * (N_int + 1)
+    V = wv[i : i + nf * (N_int + 1)].reshape(N_int + 1, nf).T
+    i += nf * (N_int + 1)
+    C = np.zeros((N_int, p - 1, nf))
+    for j in range(p - 1):
+        C[:, j, :] = wv[i : i + nf * N_int].reshape(N_int, nf)
+        i += nf * N_int
+    return {"Q": Q, "V": V, "C": C}
+
+
+def _pack(P, Q, V, C):
+    """Inverse of :func:`_unpack` (column-major ``vec`` of CasADi)."""
+    parts = [np.array([P]), Q.T.ravel(), V.T.ravel()]
+    parts += [C[:, j, :].ravel() for j in range(C.shape[1])]
+    return np.concatenate(parts)
+
+
+def _hermite_from_samples(t, q, v, d: Discretization, free):
+    """Knots and degree-p coefficients (cubic Hermite part, the rest zero) fitting a
+    sampled motion ``q, v`` (len(t), nq) at the knots."""
+    tk = d.knots_s
+    Q = np.stack([np.interp(tk, t, q[:, i]) for i in free])
+    V = np.stack([np.interp(tk, t, v[:, i]) for i in free])
+    h = d.h_s
+    dq = Q[:, 1:] - Q[:, :-1]
+    C = np.zeros((d.intervals, d.degree - 1, len(free)))
+    C[:, 0, :] = (3 * dq - h * (2 * V[:, :-1] + V[:, 1:])).T
+    C[:, 1, :] = (-2 * dq + h * (V[:, :-1] + V[:, 1:])).T
+    return Q, V, C
+
+
+def _initial_guess(model, d, free, warm_start, impulse_Ns, v_unit):
+    nf = len(free)
+    if isinstance(warm_start, BoundResult):
+        t = np.linspace(0.0, d.horizon_s, 20 * d.intervals + 1)
+        t_old = np.clip(t, 0.0, warm_start.discretization.horizon_s)
+        st = warm_start.state_at(t_old)
+        Q, V, C = _hermite_from_samples(t, st["q"], st["v"], d, free)
+        return _pack(warm_start.impulse_Ns, Q, V, C)
+    if warm_start is None:
+        Q = np.zeros((nf, d.intervals + 1))
+        V = np.zeros_like(Q)
+        V[:, 0] = v_unit * impulse_Ns
+        return _pack(impulse_Ns, Q, V, np.zeros((d.intervals, d.degree - 1, nf)))
+    import controllers  # the bound does not need controllers otherwise
+    from lab.disturbances import Impulse
+    from lab.simulate import simulate
+
+    dt = 1e-4  # [s] the simulator's default step
+    t_final = math.ceil(d.horizon_s / 1e-3) * 1e-3
+    ctrl = controllers.make(str(warm_start), model)
+    tr = simulate(model, ctrl, Impulse(impulse_Ns), t_final=t_final, dt=dt)
+    Q, V, C = _hermite_from_samples(tr.t, tr.q, tr.v, d, free)
+    V[:, 0] = v_unit * impulse_Ns  # the NLP's own impulse map (it equals the simulator's)
+    return _pack(impulse_Ns, Q, V, C)
+
+
+def dense_check(model, knots, d: Discretization, foot, limits, per_interval: int) -> dict:
+    """The optimal trajectory at ``per_interval`` + 1 evenly spaced points of every
+    interval (both ends, so both one-sided limits at each knot), and the extremes of
+    the path constraints there."""
+    s = np.linspace(0.0, 1.0, per_interval + 1)
+    rows = {k: [] for k in ("t", "q", "v", "a")}
+    for k in range(d.intervals):
+        h = knots["h"][k]
+        q, v, a = _poly_eval(knots["Q"][:, k], knots["V"][:, k], knots["C"][k], h, s)
+        rows["t"].append(knots["t"][k] + s * h)
+        rows["q"].append(q @ knots["S"].T)
+        rows["v"].append(v @ knots["S"].T)
+        rows["a"].append(a @ knots["S"].T)
+    t = np.concatenate(rows["t"])
+    q, v, a = (np.vstack(rows[k]) for k in ("q", "v", "a"))
+    phys = _inverse_dynamics_numeric(model, q, v, a)
+    lo, hi = foot
+    fz, fx, tau = phys["f_normal"], phys["f_tangent"], phys["tau"]
+    # The CoP's distance outside the foot [m], where the CoP is defined: F_normal above
+    # 1 % of the weight (on free-fall arcs, F_normal = 0 and the CoP is 0 / 0; there the
+    # moment rows of the NLP, in units of m g, are what is checked).
+    viol = np.maximum(np.maximum(-tau[:, 0] - hi * fz, lo * fz + tau[:, 0]), 0.0)
+    loaded = fz > 0.01 * model.total_mass_kg * model.g
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cop_viol = np.where(loaded, viol / fz, 0.0)
+        ratio = np.abs(fx) / fz
+    torque_ratio = max(
+        [np.abs(tau[:, i]).max() / lim for i, lim in enumerate(limits) if lim is not None],
+        default=0.0,
+    )
+    # Output arrays: drop each interval's right end (it duplicates the next knot), keep T.
+    keep = np.ones(len(t), dtype=bool)
+    keep[per_interval :: per_interval + 1] = False
+    keep[-1] = True
+    return {
+        "t": t[keep],
+        "q": q[keep],
+        "v": v[keep],
+        "tau": tau[keep],
+        "cop": phys["cop"][keep],
+        "f_normal": fz[keep],
+        "f_tangent": fx[keep],
+        "friction_needed": float(np.max(np.where(fz > 0, ratio, np.inf))),
+        "min_normal_N": float(fz.min()),
+        "max_cop_violation_m": float(cop_viol.max()),
+        "max_torque_ratio": float(torque_ratio),
+    }
+
+
+# --------------------------------------------------------------------------------------
+# Open-loop replay
+# --------------------------------------------------------------------------------------
+class TorqueReplay:
+    """A sampled controller that plays back a :class:`BoundResult`'s torque history,
+    open loop: on each period it holds the mean of the optimal ``tau(t)`` over that
+    period (3-point Gauss quadrature of the exact inverse-dynamics torque), which makes
+    the zero-order hold second-order accurate in the period.  After the horizon it
+    commands zero (the model is then at upright rest)."""
+
+    kind = "sampled"
+
+    def __init__(self, result: BoundResult, period_s: float = 1e-3):
+        self.result = result
+        self.model = result.model
+        self.period_s = check_positive("period_s", period_s)
+        T = result.discretization.horizon_s
+        n_per = int(math.ceil(T / self.period_s - 1e-9))
+        starts = np.arange(n_per) * self.period_s
+        gx = np.array([-math.sqrt(3 / 5), 0.0, math.sqrt(3 / 5)])
+        gw = np.array([5.0, 8.0, 5.0]) / 18.0
+        ends = np.minimum(starts + self.period_s, T)
+        mid, half = 0.5 * (starts + ends), 0.5 * (ends - starts)
+        tq = (mid[:, None] + half[:, None] * gx[None, :]).ravel()
+        tau = result.state_at(tq)["tau"].reshape(n_per, 3, -1)
+        frac = (ends - starts) / self.period_s  # a last, partial period holds part of it
+        self._tau = np.einsum("g,kgi->ki", gw, tau) * frac[:, None]
+
+    def reset(self, x0) -> None:
+        pass
+
+    def control(self, t, x):
+        from controllers.base import Command
+
+        k = int(round(t / self.period_s))
+        u = self._tau[k] if k < len(self._tau) else np.zeros(self.model.nu)
+        return Command(u=u.copy(), info={})
+
+
+# --------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------
+def _model_by_name(name: str):
+    from lab.models import double_pendulum
+
+    if name == "fig4":
+        return double_pendulum()
+    if name == "table2":
+        return double_pendulum(m1=25.0, m2=45.0, L1=0.9, L2=0.5, name="table2")
+    raise ValueError(f"--model {name!r} is not allowed: choose fig4 or table2")
+
+
+def _cli(args) -> int:
+    model = _model_by_name(args.model)
+    limit = None if args.hip_limit <= 0 else args.hip_limit
+    kw = dict(
+        foot=tuple(args.foot),
+        friction=args.friction,
+        torque_limit_Nm=limit,
+        hip_locked=args.hip_locked,
+        horizon_s=args.horizon,
+        degree=args.degree,
+    )
+    if args.hip_range is not None:
+        kw["joint_range_rad"] = [None, (-args.hip_range, args.hip_range)]
+    grids = [args.intervals] if not args.refine else [args.intervals * 2**i for i in range(4)]
+    res = None
+    for n in grids:
+        res = recoverability_bound(
+            model, intervals=n, warm_start=res if res is not None else "copr", **kw
+        )
+        if args.refine:
+            print(
+                f"intervals {n:4d}  degree {args.degree}  bound {res.impulse_Ns:8.3f} N s  "
+                f"({res.wall_time_s:.1f} s, {res.status})"
+            )
+    print(res.summary())
+    if args.hip_locked:
+        from lab.bound_analytic import RigidPendulum
+
+        rp = RigidPendulum.from_model(model)
+        d = args.foot[1]
+        print(
+            f"analytic (rigid pendulum): linearized {rp.linear_impulse(d):.3f} N s, "
+            f"linearized over {args.horizon:g} s {rp.linear_impulse(d, args.horizon):.3f} N s, "
+            f"exact nonlinear {rp.nonlinear_impulse(d):.3f} N s"
+        )
+    print(f"{res.impulse_Ns:.3f}")
+    return 0 if res.success else 1
+
+
+def add_cli(subparsers) -> None:
+    """Add ``balance-lab bound`` to an argparse ``subparsers``."""
+    p = subparsers.add_parser(
+        "bound",
+        help="the largest impulse any controller could recover from (one NLP, IPOPT)",
+        description=(
+            "Solve the recoverability bound (lab.bound). The last line printed is the bound in N s."
+        ),
+    )
+    p.add_argument("--model", default="fig4", choices=["fig4", "table2"])
+    p.add_argument(
+        "--friction",
+        type=float,
+        default=None,
+        metavar="MU",
+        help="Coulomb friction coefficient (default: unlimited)",
+    )
+    p.add_argument(
+        "--foot",
+        type=float,
+        nargs=2,
+        default=(-0.1, 0.1),
+        metavar=("LO", "HI"),
+        help="foot extent [m] about the ankle (default -0.1 0.1)",
+    )
+    p.add_argument(
+        "--hip-limit",
+        type=float,
+        default=HIP_TORQUE_LIMIT_NM,
+        metavar="NM",
+        help=f"hip torque limit [N m] (default {HIP_TORQUE_LIMIT_NM:g}; <= 0: none)",
+    )
+    p.add_argument(
+        "--hip-range",
+        type=float,
+        default=None,
+        metavar="RAD",
+        help="hip angle range +-RAD (default: the failure criteria's pi/2)",
+    )
+    p.add_argument("--hip-locked", action="store_true", help="weld the hip at zero")
+    p.add_argument("--horizon", type=float, default=DEFAULT_HORIZON_S, metavar="S")
+    p.add_argument("--intervals", type=int, default=DEFAULT_INTERVALS, metavar="N")
+    p.add_argument("--degree", type=int, default=DEFAULT_DEGREE, metavar="P")
+    p.add_argument(
+        "--refine",
+        action="store_true",
+        help="also solve on 2x, 4x, 8x the intervals and print the table",
+    )
+    p.set_defaults(func=_cli)
