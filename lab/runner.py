@@ -30,6 +30,7 @@ import heapq
 import math
 import os
 import socket
+import sys
 import threading
 import time
 from collections import deque
@@ -261,12 +262,29 @@ def make_executor(jobs: int | None = None, scheduler: str | None = None):
     if jobs == 1:
         yield SerialExecutor(), "in-process (jobs = 1)", 1
         return
+    method, ctx = _mp_context()
+    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
+        # Start every worker now, before the driver starts any thread (progress bar).
+        for f in [ex.submit(_ready) for _ in range(jobs)]:
+            f.result()
+        yield ex, f"process pool ({jobs} workers, {method})", jobs + 1
+
+
+def _ready() -> int:
+    return os.getpid()
+
+
+def _mp_context():
+    """Worker processes by ``fork`` where the platform has it (Linux): the workers
+    inherit the imported lab, and a script calling :func:`run_study` needs no
+    ``if __name__ == "__main__"`` guard.  Elsewhere ``spawn`` (macOS, Windows), where
+    a script needs that guard, as with any process pool.  No worker touches the
+    parent's SQLite connection (only the driver writes the store)."""
     import multiprocessing
 
-    ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["lab.runner", "controllers", "lab.simulate", "lab.metrics"])
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
-        yield ex, f"process pool ({jobs} workers)", jobs + 1
+    if "fork" in multiprocessing.get_all_start_methods() and sys.platform != "darwin":
+        return "fork", multiprocessing.get_context("fork")
+    return "spawn", multiprocessing.get_context("spawn")
 
 
 # --- bisection ---------------------------------------------------------------------
@@ -627,6 +645,7 @@ def plan_and_run(
         estimate += len(st.controllers) * (
             len(grid_disturbances(st)) if st.search is None else Search(st.search).estimate()
         ) + int(st.bound.enabled and has_bound)
+    tqdm.monitor_interval = 0  # no monitor thread: worker processes may be forked later
     bar = tqdm(total=estimate, disable=not progress, unit="case", desc="cases", leave=True)
     drv = _Driver(executor, store, bar, window)
     drv.stats.fingerprint = fingerprint
