@@ -22,6 +22,8 @@ import tomllib
 # warning, so that it cannot take the other subcommands down with it.
 CLI_MODULES: tuple[str, ...] = (
     "lab.bound",  # balance-lab bound
+    "lab.human",  # balance-lab compare-human
+    "lab.animate",  # balance-lab animate
 )
 
 MODEL_ALIASES = {
