@@ -170,7 +170,8 @@ def test_metrics_of_a_failed_trial_stop_at_the_failure():
     )
     m = metrics.trajectory_metrics(traj)
     assert m["max_cop_m"] == 0.1 and m["max_tau0_Nm"] == 1.0
-    assert m["effort_N2m2s"] == pytest.approx(0.5, rel=1e-12)  # 1 N m squared over 0.5 s
+    # (1 N m)^2 over 0.5 s; 1e-12 relative: a sum of five trapezoids, rounding only.
+    assert m["effort_N2m2s"] == pytest.approx(0.5, rel=1e-12)
     assert math.isnan(m["settle_time_s"]) and m["failure"] == "cop"
 
 
@@ -407,7 +408,7 @@ def test_bound_columns_come_from_recoverability_bound(tmp_path, monkeypatch):
     np.testing.assert_array_equal(table["fraction_of_bound"], table["impulse_Ns"] / 25.0)
 
 
-def test_sampled_controller_in_a_study():
+def test_sampled_controller_in_a_study(tmp_path):
     if "clqr" not in controllers.available():
         pytest.skip("clqr is not registered yet (controllers/clqr.py)")
     st = S.from_dict(
@@ -417,11 +418,26 @@ def test_sampled_controller_in_a_study():
             "controller": [{"name": "clqr"}],
         }
     )
-    table = runner.run_study(st, jobs=1, write=False, out=pytest.importorskip("tempfile").mkdtemp())
+    table = runner.run_study(st, jobs=1, write=False, out=tmp_path)
     row = table.iloc[0]
     assert row["error"] == "" and bool(row["survived"])
     assert row["solve_us_p50"] > 0 and row["solve_us_max"] >= row["solve_us_p95"]
     assert row["fallback_count"] >= 0
+
+
+@pytest.mark.slow
+def test_paper_ordering_with_clqr(serial_search):
+    # Fig. 6 and Section III.A: lqr < lqr_sat < clqr < copr.  lqr, lqr_sat and copr
+    # come from the store of the serial search above; only clqr runs here.
+    if "clqr" not in controllers.available():
+        pytest.skip("clqr is not registered yet (controllers/clqr.py)")
+    _, _, _, tmp = serial_search
+    text = SEARCH + '[[controller]]\nname = "clqr"\nparams = {{ horizon_s = 1.0 }}\n'
+    st = study(tmp, text, name="small-clqr")
+    tables, stats = runner.run_studies([st], out=tmp / "out", jobs=2, write=False)
+    v = dict(zip(tables["small-clqr"]["controller"], tables["small-clqr"]["max_impulse_Ns"]))
+    assert v["lqr"] < v["lqr_sat"] < v["clqr"] < v["copr"]
+    assert stats.from_store >= 3 * 7  # the other three searches' probes at least
 
 
 def test_table_equal_ignores_only_the_timing_columns():
@@ -429,3 +445,12 @@ def test_table_equal_ignores_only_the_timing_columns():
     b = a.assign(solve_us_p50=[5.0, 6.0])
     assert runner.table_equal(a, b) and not runner.table_equal(a, b, ignore=())
     assert not runner.table_equal(a, a.assign(x=[1.0 + 1e-15, math.nan]))
+
+
+def test_without_dask_the_scheduler_option_says_what_to_install(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)  # import fails
+    with pytest.raises(ValueError, match=r"balance-lab\[distributed\]"):
+        with runner.make_executor(scheduler="tcp://127.0.0.1:1"):
+            pass
