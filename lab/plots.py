@@ -29,16 +29,14 @@ def _survived(v) -> bool:
 
 
 def _label(row) -> str:
-    return (
-        row["controller"]
-        if row["variant"] == "default"
-        else f"{row['controller']}\n{row['variant']}"
-    )
+    if row["variant"] == "default":
+        return row["controller"]
+    return f"{row['controller']}\n" + str(row["variant"]).replace(",", "\n")
 
 
 def plot_bars(table: pd.DataFrame, path: Path, title: str = "") -> Path:
     """Fig. 6 look-alike."""
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(table) + 2), 4.2))
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.5 * len(table) + 2), 4.4))
     x = np.arange(len(table))
     ours = table["max_impulse_Ns"].to_numpy(dtype=float)
     ax.bar(x, ours, width=0.55, color="#4c72b0", label="this lab")
@@ -72,7 +70,7 @@ def plot_bars(table: pd.DataFrame, path: Path, title: str = "") -> Path:
     bound = table["bound_Ns"].dropna().unique() if "bound_Ns" in table else []
     for b in bound:
         ax.axhline(b, color="k", ls="--", lw=1, label=f"physical bound {b:.1f} N s")
-    ax.set_xticks(x, [_label(r) for _, r in table.iterrows()], fontsize=8)
+    ax.set_xticks(x, [_label(r) for _, r in table.iterrows()], fontsize=7)
     ax.set_ylabel("largest survivable impulse [N s]")
     ax.set_title(title or "Maximum push before foot rotation / falling", fontsize=10)
     ax.legend(fontsize=8, loc="upper left")
