@@ -63,12 +63,13 @@ class FailureCriteria:
     def as_dict(self) -> dict:
         return asdict(self)
 
-    def evaluate(self, t, q, v, monitor):
+    def evaluate(self, t, q, v, monitor, check_rest: bool = True):
         """(failure, time, detail) of the first violated criterion, or (None, None, "").
 
         ``q, v`` are sampled at ``t``; ``monitor`` holds, for each interval
         ``[t[k], t[k+1])``, the extremes over every simulation step inside it
         (``cop_min, cop_max, f_normal_min, slip_max``), so no step goes unchecked.
+        ``check_rest=False`` skips the end-of-trial rest check (for a partial trial).
         """
         lo, hi = self.foot_m
         pad = np.zeros(1, dtype=bool)
@@ -96,6 +97,8 @@ class FailureCriteria:
                 "slip": f"|f_t / f_n| > {self.friction}",
             }[kind]
             return kind, float(t[i]), detail
+        if not check_rest:
+            return None, None, ""
         if np.abs(q[-1]).max() > self.rest_angle_rad or np.abs(v[-1]).max() > self.rest_rate_rads:
             return "fall", float(t[-1]), "not back at upright rest by t_final"
         return None, None, ""

@@ -116,6 +116,7 @@ def simulate(
     record_dt: float = 1e-3,
     sensing: Sensing | None = None,
     actuation: Actuation | None = None,
+    stop_on_failure: bool = False,
 ) -> Trajectory:
     """Simulate ``controller`` on ``model`` from ``x0`` (default upright rest) under
     ``disturbance`` (an :class:`Impulse`, a :class:`Push`, a list of them, or None).
@@ -129,6 +130,11 @@ def simulate(
     rate limits, actuator lag, a control period for continuous controllers) make the
     trial imperfect (:mod:`lab.imperfections`); left at None, or ideal, the trial runs
     exactly as without them.
+
+    ``stop_on_failure`` ends a sampled controller's trial at the control period in
+    which it fails (the rest of the record is NaN: not simulated); a QP controller
+    otherwise keeps solving for seconds after a fall.  Continuous controllers are one
+    compiled rollout and always run to ``t_final``.
     """
     check_positive("t_final", t_final)
     check_positive("dt", dt)
@@ -162,7 +168,18 @@ def simulate(
     actuation = actuation or Actuation()
     if not (sensing.ideal and actuation.ideal):
         t, X, tau, mon, info, k = _run_imperfect(
-            model, controller, x0, fx, p, W, at, dt, record_dt, sensing, actuation
+            model,
+            controller,
+            x0,
+            fx,
+            p,
+            W,
+            at,
+            dt,
+            record_dt,
+            sensing,
+            actuation,
+            criteria if stop_on_failure else None,
         )
         cop, f_n, f_t, com = info.pop("_cop"), info.pop("_fn"), info.pop("_ft"), info.pop("_com")
     elif kind == "continuous":
@@ -194,7 +211,10 @@ def simulate(
                 "control period must be a whole number of simulation steps"
             )
         k_fine = _record_stride(n_steps, dt, record_dt, n_sub)
-        X, tau, mon, info = _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k_fine, dt)
+        stop = criteria if stop_on_failure else None
+        X, tau, mon, info = _run_sampled(
+            model, controller, x0, fx, p, W, at, n_sub, k_fine, dt, stop
+        )
         k = _record_stride(n_steps, dt, record_dt)
         if k % k_fine:
             k = k_fine
@@ -251,8 +271,26 @@ def _at_records(fx: np.ndarray, k: int) -> np.ndarray:
     return np.hstack([rec, rec[:, -1:]])
 
 
-def _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k, dt):
-    """Zero-order hold: call ``control`` every period, roll the plant in between."""
+def _failed(criteria, X, mon, nq, r0, r1, k, dt) -> bool:
+    """Has the trial failed within records ``r0..r1`` (for ``stop_on_failure``)?"""
+    if criteria is None:
+        return False
+    t = np.arange(r0, r1 + 1) * k * dt
+    seg = dict(zip(rollout.MONITOR_NAMES, mon[:, r0:r1]))
+    q, v = X[:nq, r0 : r1 + 1].T, X[nq : 2 * nq, r0 : r1 + 1].T
+    return criteria.evaluate(t, q, v, seg, check_rest=False)[0] is not None
+
+
+def _not_simulated(X, tau, mon, r1) -> None:
+    """After a stop: the rest of the record is NaN."""
+    X[:, r1 + 1 :] = np.nan
+    tau[r1:] = np.nan
+    mon[:, r1:] = np.nan
+
+
+def _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k, dt, stop=None):
+    """Zero-order hold: call ``control`` every period, roll the plant in between.
+    ``stop``: the failure criteria that end the trial early, or None."""
     n_ch = W.shape[1]
     n_steps = fx.shape[1]
     chunk = rollout.plant_chunk(model, dt, n_ch, k)
@@ -287,7 +325,11 @@ def _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k, dt):
         mon[:, r0:r1] = np.array(m)
         tau[r0:r1] = u
         x = seg[:, -1]
-    tau[-1] = tau[-2]
+        if _failed(stop, X, mon, model.nq, r0, r1, k, dt):
+            _not_simulated(X, tau, mon, r1)
+            break
+    else:
+        tau[-1] = tau[-2]
     keys = sorted({key for d in infos for key in d})
     per_sample = {key: np.array([d.get(key, np.nan) for d in infos], dtype=float) for key in keys}
     # Hold each sample's info over its period, so info arrays align with t.
@@ -303,7 +345,9 @@ def _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k, dt):
 COMPILED_MEASUREMENT = True
 
 
-def _run_imperfect(model, controller, x0, fx, p, W, at, dt, record_dt, sensing, actuation):
+def _run_imperfect(
+    model, controller, x0, fx, p, W, at, dt, record_dt, sensing, actuation, stop=None
+):
     """Sampled measurement, imperfect sensing and actuation (:mod:`lab.imperfections`).
 
     Every control period the controller sees ``Measurement.observe(x)``; continuous
@@ -400,6 +444,10 @@ def _run_imperfect(model, controller, x0, fx, p, W, at, dt, record_dt, sensing, 
         U[:, r0 : r1 + 1] = u[:, None]
         mon[:, r0:r1] = np.array(m)
         xs = seg[:, -1]
+        if not continuous and _failed(stop, X, mon, model.nq, r0, r1, k, dt):
+            X[:, r1 + 1 :] = np.nan
+            mon[:, r1:] = np.nan
+            break
 
     r = 1
     k_out = _record_stride(n_steps, dt, record_dt)

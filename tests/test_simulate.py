@@ -262,3 +262,18 @@ def test_slip_detected_when_friction_is_low(dip, copr):
 def test_bad_input_names_the_parameter(dip, lqr, call, match):
     with pytest.raises(ValueError, match=match):
         call(dip, lqr)
+
+
+def test_stop_on_failure_ends_a_sampled_trial_early_and_changes_nothing_before(dip):
+    ctrl = SampledLQR(dip, 0.01)
+    full = lab.simulate(dip, ctrl, lab.Impulse(10.0))
+    stop = lab.simulate(dip, ctrl, lab.Impulse(10.0), stop_on_failure=True)
+    assert full.failure == stop.failure == "cop"
+    assert stop.failure_time == full.failure_time
+    n = int(np.isfinite(stop.q[:, 0]).sum())
+    assert n < len(full.t) // 10  # it stopped within the first tenth of the trial
+    np.testing.assert_array_equal(stop.q[:n], full.q[:n])
+    np.testing.assert_array_equal(stop.cop[: n - 1], full.cop[: n - 1])
+    assert np.isnan(stop.q[n:]).all()  # not simulated, and says so
+    ok = lab.simulate(dip, ctrl, lab.Impulse(3.0), stop_on_failure=True)
+    np.testing.assert_array_equal(ok.q, lab.simulate(dip, ctrl, lab.Impulse(3.0)).q)
