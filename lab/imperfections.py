@@ -76,6 +76,7 @@ class Actuation:
     * ``control_period_s``: continuous controllers are sampled at this period instead
       of ideally (their internal state still integrates with the plant; only the
       measurement is held).  Default, when any imperfection is present: 1 ms.
+      Sampled controllers keep their own ``period_s``.
     """
 
     torque_limit_Nm: float | tuple[float, ...] | None = None

@@ -211,6 +211,15 @@ def _plots_of_kind(kind, study, table, store, folder) -> list[Path]:
             outcome = "recovered" if _survived(row["survived"]) else f"failed: {row['failure']}"
             title = f"{row['controller']} ({row['variant']}): {push_label(row)}, {outcome}"
             out.append(plot_response(frame, folder / f"{name}.png", title, foot))
+    elif kind == "push_map":
+        out += _push_maps(study, table, folder)
+    elif kind == "ranking":
+        from lab import export, robustness
+
+        rank = robustness.ranking(table)
+        rank.to_csv(folder / "ranking.csv", index=False)
+        (folder / "ranking.md").write_text(export.to_markdown(rank) + "\n")
+        out.append(robustness.plot_ranking(rank, folder / "ranking.png", study.title))
     elif kind == "compare":
         for impulse, g in table.groupby("impulse_Ns", sort=True):
             what = push_label(g.iloc[0])
@@ -227,4 +236,30 @@ def _plots_of_kind(kind, study, table, store, folder) -> list[Path]:
             if frames:
                 title = f"{study.title}: {what}"
                 out.append(plot_compare(frames, folder / f"compare_{impulse:g}Ns.png", title, foot))
+    return out
+
+
+def _push_maps(study, table: pd.DataFrame, folder: Path) -> list[Path]:
+    """One push map (:func:`lab.robustness.plot_push_map`) per push point, direction
+    and imperfection; backward pushes are drawn with |force|."""
+    from lab import models, robustness
+
+    model = getattr(models, study.model.builder)(**dict(study.model.params))
+    t = table.assign(direction=np.sign(table["force_N"]).replace(0, 1.0))
+    t = t.assign(force_N=t["force_N"].abs())
+    groups = ["push_link", "push_at_frac", "direction"]
+    if "imperfection" in t:
+        groups.append("imperfection")
+    out = []
+    for key, g in t.groupby(groups, sort=True):
+        link, at, sign = key[:3]
+        where = f"link {link} at {at:g}, {'forward' if sign > 0 else 'backward'}"
+        if len(key) > 3:
+            where += f", {key[3]}"
+        name = _slug(
+            "push_map", f"link{link}", f"at{at:g}", "fwd" if sign > 0 else "back", *key[3:]
+        )
+        out.append(
+            robustness.plot_push_map(g, folder / f"{name}.png", model, f"{study.title}: {where}")
+        )
     return out

@@ -80,37 +80,73 @@ def plot_push_map(table: pd.DataFrame, path: str | Path, model=None, title: str 
     return path
 
 
-def ranking(tables: dict[str, pd.DataFrame], ideal: pd.DataFrame | None = None) -> pd.DataFrame:
+def ranking(table: pd.DataFrame, reference: str = "ideal") -> pd.DataFrame:
     """The largest survivable impulse of every controller under every imperfection
-    (one row per study, controller and imperfection), beside its ideal value, ranked
-    within each imperfection (1 = survives the largest push)."""
-    rows = []
-    ideal_by = {}
-    if ideal is not None:
-        for _, r in ideal.iterrows():
-            ideal_by[r["controller"]] = r["max_impulse_Ns"]
-    for name, df in tables.items():
-        if "max_impulse_Ns" not in df:
-            continue
-        for _, r in df.iterrows():
-            rows.append(
-                {
-                    "study": name,
-                    "imperfection": r["variant"].split(" / ")[-1]
-                    if " / " in str(r["variant"])
-                    else r["variant"],
-                    "controller": r["controller"],
-                    "max_impulse_Ns": r["max_impulse_Ns"],
-                    "ideal_max_impulse_Ns": ideal_by.get(r["controller"], math.nan),
-                }
-            )
-    out = pd.DataFrame(rows)
-    if out.empty:
-        return out
+    (median, min and max over seeds), beside its value under ``reference`` (the
+    imperfection entry with nothing imperfect), ranked within each imperfection
+    (1 = survives the largest push)."""
+    if "imperfection" not in table or "max_impulse_Ns" not in table:
+        return pd.DataFrame()
+    keys = ["controller", "variant", "imperfection"]
+    g = table.groupby(keys, sort=False)["max_impulse_Ns"]
+    out = pd.DataFrame(
+        {
+            "max_impulse_Ns": g.median(),
+            "max_impulse_min_Ns": g.min(),
+            "max_impulse_max_Ns": g.max(),
+            "seeds": g.size(),
+        }
+    ).reset_index()
+    ref = out[out["imperfection"] == reference].set_index(["controller", "variant"])
+    out["ideal_max_impulse_Ns"] = [
+        ref["max_impulse_Ns"].get((c, v), math.nan)
+        for c, v in zip(out["controller"], out["variant"])
+    ]
     out["fraction_of_ideal"] = out["max_impulse_Ns"] / out["ideal_max_impulse_Ns"]
     out["rank"] = (
-        out.groupby(["study", "imperfection"])["max_impulse_Ns"]
+        out.groupby("imperfection")["max_impulse_Ns"]
         .rank(ascending=False, method="min")
         .astype(int)
     )
-    return out.sort_values(["study", "imperfection", "rank", "controller"]).reset_index(drop=True)
+    order = {name: i for i, name in enumerate(dict.fromkeys(table["imperfection"]))}
+    out["_o"] = out["imperfection"].map(order)
+    return out.sort_values(["_o", "rank", "controller"]).drop(columns="_o").reset_index(drop=True)
+
+
+def plot_ranking(rank: pd.DataFrame, path: str | Path, title: str = "") -> Path:
+    """Grouped bars: the largest survivable impulse per imperfection and controller,
+    whiskers over seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    imps = list(dict.fromkeys(rank["imperfection"]))
+    ctrls = list(
+        dict.fromkeys(
+            rank["controller"] + rank["variant"].map(lambda v: "" if v == "default" else f" ({v})")
+        )
+    )
+    rank = rank.assign(
+        label=rank["controller"]
+        + rank["variant"].map(lambda v: "" if v == "default" else f" ({v})")
+    )
+    width = 0.8 / max(1, len(ctrls))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.3 * len(imps) + 2), 4.2))
+    for j, c in enumerate(ctrls):
+        sub = rank[rank["label"] == c].set_index("imperfection")
+        x = np.arange(len(imps)) + (j - (len(ctrls) - 1) / 2) * width
+        y = np.array([sub["max_impulse_Ns"].get(i, np.nan) for i in imps], float)
+        lo = y - np.array([sub["max_impulse_min_Ns"].get(i, np.nan) for i in imps], float)
+        hi = np.array([sub["max_impulse_max_Ns"].get(i, np.nan) for i in imps], float) - y
+        ax.bar(x, y, width, label=c, yerr=[lo, hi], capsize=2)
+    ax.set_xticks(np.arange(len(imps)), imps, rotation=20, ha="right", fontsize=8)
+    ax.set_ylabel("largest survivable impulse [N s]")
+    ax.set_title(title or "ranking under each imperfection")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -110,6 +110,19 @@ def _model(desc: dict):
     return _MODELS[key]
 
 
+def _plant(model_desc: dict, plant: dict | None):
+    """The simulated plant: the model itself, or its perturbed copy (model mismatch)."""
+    if not plant:
+        return _model(model_desc)
+    key = case_key({"model": model_desc, "plant": plant})
+    if key not in _MODELS:
+        from lab.imperfections import perturbed
+        from lab.models import build_model
+
+        _MODELS[key] = build_model(perturbed(_model(model_desc).params, **plant))
+    return _MODELS[key]
+
+
 def _controller(model_desc: dict, ctrl_desc: dict):
     """The controller of a case.  Continuous controllers are built once per process
     and description (their compiled rollout is cached on the object).  Sampled ones
@@ -137,6 +150,7 @@ def _disturbance(d: dict):
 
 def _run_trial(desc: dict) -> tuple[dict, bytes | None]:
     from lab.failure import FailureCriteria
+    from lab.imperfections import Actuation, Sensing
     from lab.metrics import trajectory_metrics
     from lab.simulate import simulate
     from lab.store import frame_to_bytes
@@ -147,13 +161,16 @@ def _run_trial(desc: dict) -> tuple[dict, bytes | None]:
     criteria = FailureCriteria(**f)
     sim = desc["simulation"]
     traj = simulate(
-        model,
+        _plant(desc["model"], desc.get("plant")),  # the controller keeps the nominal model
         ctrl,
         _disturbance(desc["disturbance"]),
         t_final=sim["t_final_s"],
         dt=sim["dt_s"],
         record_dt=sim["record_dt_s"],
         criteria=criteria,
+        sensing=Sensing(**desc.get("sensing", {})),
+        actuation=Actuation(**desc.get("actuation", {})),
+        stop_on_failure=True,  # the metrics stop at the failure anyway
     )
     period = getattr(ctrl, "period_s", None) if ctrl.kind == "sampled" else None
     metrics = trajectory_metrics(traj, criteria, period)
@@ -415,8 +432,10 @@ def model_label(spec: S.ModelSpec) -> str:
     return f"{spec.builder}({','.join(f'{k}={v}' for k, v in p.items())})"
 
 
-def _base_desc(study: S.Study, c: S.ControllerSpec, fingerprint: str) -> dict:
-    return {
+def _base_desc(
+    study: S.Study, c: S.ControllerSpec, fingerprint: str, imp: S.ImperfectionSpec | None = None
+) -> dict:
+    desc = {
         "kind": "trial",
         "model": {"builder": study.model.builder, "params": S.params_dict(study.model.params)},
         "controller": {"name": c.name, "params": S.resolved_controller_params(study, c)},
@@ -429,18 +448,41 @@ def _base_desc(study: S.Study, c: S.ControllerSpec, fingerprint: str) -> dict:
         "trajectory_dt_s": study.output.trajectory_dt_s if study.output.trajectories else None,
         "code": fingerprint,
     }
+    # Only non-empty imperfections enter the description: an ideal entry is then the
+    # very same case as in an ideal study (same key, same stored result).
+    if imp is not None:
+        for part in ("sensing", "actuation", "plant"):
+            if getattr(imp, part):
+                desc[part] = S.params_dict(getattr(imp, part))
+    return desc
 
 
-def _dist_desc(study: S.Study, **magnitude) -> dict:
+def _dist_desc(study: S.Study, link=None, at_frac=None, **magnitude) -> dict:
     d = study.disturbance
-    return {"kind": d.kind, "link": d.link, "at_frac": d.at_frac, "t_s": d.t_s, **magnitude}
+    return {
+        "kind": d.kind,
+        "link": d.link if link is None else link,
+        "at_frac": d.at_frac if at_frac is None else at_frac,
+        "t_s": d.t_s,
+        **magnitude,
+    }
 
 
 def grid_disturbances(study: S.Study) -> list[dict]:
+    """Every grid case: each push point, each direction, each magnitude."""
     d = study.disturbance
-    if d.kind == "impulse":
-        return [_dist_desc(study, impulse_Ns=x) for x in d.impulse_Ns]
-    return [_dist_desc(study, force_N=f, duration_s=t) for f in d.force_N for t in d.duration_s]
+    out = []
+    for link, at in d.where():
+        for sign in d.directions:
+            if d.kind == "impulse":
+                out += [_dist_desc(study, link, at, impulse_Ns=sign * x) for x in d.impulse_Ns]
+            else:
+                out += [
+                    _dist_desc(study, link, at, force_N=sign * f, duration_s=t)
+                    for f in d.force_N
+                    for t in d.duration_s
+                ]
+    return out
 
 
 def bound_available() -> tuple[bool, str]:
@@ -590,10 +632,12 @@ class _Driver:
             self.ready.append((cb, rec))
 
 
-def _static_columns(study: S.Study, c: S.ControllerSpec, paper: dict) -> dict:
+def _static_columns(
+    study: S.Study, c: S.ControllerSpec, paper: dict, imp: S.ImperfectionSpec | None = None
+) -> dict:
     value, note = S.paper_max_impulse(c.paper, paper)
     d = study.disturbance
-    return {
+    cols = {
         "study": study.name,
         "controller": c.name,
         "variant": c.variant,
@@ -604,6 +648,13 @@ def _static_columns(study: S.Study, c: S.ControllerSpec, paper: dict) -> dict:
         "push_time_s": d.t_s,
         "_paper": (value, note),
     }
+    if imp is not None:
+        cols["imperfection"] = imp.name
+        cols["seed"] = math.nan if imp.seed is None else imp.seed
+        if imp.sensing or imp.actuation or imp.plant:
+            # the paper's numbers are for the ideal case only
+            cols["_paper"] = (math.nan, "the paper has no imperfect case")
+    return cols
 
 
 def _metric_columns(rec: dict | None) -> dict:
@@ -642,7 +693,7 @@ def plan_and_run(
     estimate = 0
     for r in runs:
         st = r.study
-        estimate += len(st.controllers) * (
+        estimate += len(st.controllers) * max(1, len(st.imperfections)) * (
             len(grid_disturbances(st)) if st.search is None else Search(st.search).estimate()
         ) + int(st.bound.enabled and has_bound)
     tqdm.monitor_interval = 0  # no monitor thread: worker processes may be forked later
@@ -665,14 +716,15 @@ def plan_and_run(
                     f"bound_Ns and fraction_of_bound are NaN: lab.recoverability_bound is "
                     f"not available ({why_no_bound})"
                 )
-        for c in st.controllers:
-            base = _base_desc(st, c, fingerprint)
-            static = _static_columns(st, c, paper)
+        for c, imp in [(c, imp) for c in st.controllers for imp in st.imperfections or (None,)]:
+            base = _base_desc(st, c, fingerprint, imp)
+            static = _static_columns(st, c, paper, imp)
             rank = 1 if kinds[(st.name, c.name, c.variant)] == "sampled" else 2
             if st.search is None:
                 for dist in grid_disturbances(st):
                     magnitude = ("impulse_Ns", "force_N", "duration_s")
                     row = {**static, **{k: v for k, v in dist.items() if k in magnitude}}
+                    row["push_link"], row["push_at_frac"] = dist["link"], dist["at_frac"]
                     row["_rec"] = None
                     r.rows.append(row)
 
@@ -801,6 +853,8 @@ _FIRST = [
     "study",
     "controller",
     "variant",
+    "imperfection",
+    "seed",
     "model",
     "disturbance",
     "push_link",

@@ -357,13 +357,8 @@ def _run_imperfect(
     continuous = controller.kind == "continuous"
     if continuous:
         period = actuation.control_period_s or 1e-3
-    else:
+    else:  # a sampled controller keeps its own period (control_period_s is for the others)
         period = controller.period_s
-        if actuation.control_period_s not in (None, period):
-            raise ValueError(
-                f"control_period_s = {actuation.control_period_s!r} is not allowed for a "
-                f"sampled controller with period_s = {period!r}: leave it None"
-            )
     n_steps = fx.shape[1]
     n_sub = int(round(period / dt))
     if n_sub < 1 or not math.isclose(n_sub * dt, period, rel_tol=1e-9):

@@ -49,7 +49,7 @@ STANDARD_T_FINAL_S = 5.0
 
 MODEL_BUILDERS = ("double_pendulum", "planar_biped")
 DISTURBANCE_KINDS = ("impulse", "push")
-PLOT_KINDS = ("bars", "response", "compare", "sweep")
+PLOT_KINDS = ("bars", "response", "compare", "sweep", "push_map", "ranking")
 
 Params = tuple[tuple[str, Any], ...]
 
@@ -111,6 +111,25 @@ class DisturbanceSpec:
     impulse_Ns: tuple[float, ...] = ()
     force_N: tuple[float, ...] = ()
     duration_s: tuple[float, ...] = ()
+    points: tuple[tuple[int, float], ...] = ()  # several (link, at_frac); () = (link, at_frac)
+    directions: tuple[float, ...] = (1.0,)  # +1 forward (toward +x), -1 backward
+
+    def where(self) -> tuple[tuple[int, float], ...]:
+        return self.points or ((self.link, self.at_frac),)
+
+
+@dataclass(frozen=True)
+class ImperfectionSpec:
+    """One ``[[imperfection]]`` (after merging the study's ``[sensing]``,
+    ``[actuation]`` and ``[plant]`` defaults and expanding its ``seeds``): the keyword
+    arguments of :class:`lab.imperfections.Sensing`, :class:`~lab.imperfections.Actuation`
+    and :func:`lab.imperfections.perturbed`.  All three empty is the ideal case."""
+
+    name: str
+    sensing: Params = ()
+    actuation: Params = ()
+    plant: Params = ()
+    seed: int | None = None
 
 
 @dataclass(frozen=True)
@@ -167,6 +186,7 @@ class Study:
     search: SearchSpec | None = None
     bound: BoundSpec = field(default_factory=BoundSpec)
     output: OutputSpec = field(default_factory=OutputSpec)
+    imperfections: tuple[ImperfectionSpec, ...] = ()  # () = the ideal case only
 
     @property
     def kind(self) -> str:
@@ -194,6 +214,16 @@ class Study:
             {**asdict(c), "params": params_dict(c.params)} for c in self.controllers
         ]
         d["failure"] = params_dict(self.failure)
+        d["imperfections"] = [
+            {
+                "name": i.name,
+                "sensing": params_dict(i.sensing),
+                "actuation": params_dict(i.actuation),
+                "plant": params_dict(i.plant),
+                "seed": i.seed,
+            }
+            for i in self.imperfections
+        ]
         d["kind"] = self.kind
         return plain(d)
 
@@ -400,6 +430,17 @@ def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> 
     if not 0.0 <= at <= 1.0:
         raise d.err("at_frac", f"= {at!r} is not allowed: it must lie in [0, 1]")
     t_s = d.number("t_s", 0.0, nonneg=True)
+    points = []
+    for pt in d.get("points", [], list):
+        if (
+            not (isinstance(pt, list) and len(pt) == 2 and _is(pt[0], int) and _is(pt[1], float))
+            or not 0.0 <= pt[1] <= 1.0
+        ):
+            raise d.err("points", f"= {pt!r} is not allowed: each point is [link, at_frac]")
+        points.append((int(pt[0]), float(pt[1])))
+    directions = d.get("directions", [1.0], list)
+    if not directions or any(x not in (1, -1) for x in directions):
+        raise d.err("directions", f"= {directions!r} is not allowed: a list of 1 and -1")
     dist = DisturbanceSpec(
         kind=kind,
         link=link,
@@ -408,6 +449,8 @@ def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> 
         impulse_Ns=magnitudes(d, "impulse_Ns") if kind == "impulse" else (),
         force_N=magnitudes(d, "force_N") if kind == "push" else (),
         duration_s=magnitudes(d, "duration_s") if kind == "push" else (),
+        points=tuple(points),
+        directions=tuple(float(x) for x in directions),
     )
     if any(x <= 0 for x in dist.duration_s):
         raise d.err("duration_s", f"= {list(dist.duration_s)!r} is not allowed: each must be > 0")
@@ -478,6 +521,11 @@ def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> 
                 "give each entry a distinct variant"
             )
         seen.add((c.name, c.variant))
+    imperfections = _imperfections(top, model, file)
+    if search is not None and (dist.points or dist.directions != (1.0,)):
+        raise ValueError(
+            f"{file}: [disturbance] points and directions need a grid study (no [search])"
+        )
     top.finish()
     return Study(
         name=name,
@@ -492,7 +540,68 @@ def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> 
         search=search,
         bound=bound,
         output=output,
+        imperfections=imperfections,
     )
+
+
+PLANT_KEYS = ("mass", "length", "com")
+
+
+def _imperfections(top: _Table, model: ModelSpec, file: str) -> tuple[ImperfectionSpec, ...]:
+    """``[sensing]``, ``[actuation]``, ``[plant]`` (defaults for every entry) and
+    ``[[imperfection]]`` entries: ``name``, the same three tables, and ``seeds`` (one
+    case per seed: it seeds the sensing noise and the plant's random draws)."""
+    from lab import params as P
+    from lab.imperfections import Actuation, Sensing, perturbed
+
+    base = {k: top.get(k, {}, dict) for k in ("sensing", "actuation", "plant")}
+    entries = top.get("imperfection", [], list)
+    if not entries and not any(base.values()):
+        return ()
+    if not entries:
+        entries = [{"name": "imperfect"}]
+    build = {"double_pendulum": P.double_pendulum_params, "planar_biped": P.planar_biped_params}
+    nominal = build[model.builder](**params_dict(model.params))
+    out = []
+    for i, entry in enumerate(entries):
+        t = _Table(entry, f"[[imperfection]] #{i + 1} ", file)
+        name = t.get("name", None, str)
+        if not name:
+            raise t.err("name", "is missing: every imperfection needs a name")
+        parts = {k: {**base[k], **t.get(k, {}, dict)} for k in base}
+        seeds = t.get("seeds", [None], list)
+        t.finish()
+        for seed in seeds:
+            if seed is not None and not (_is(seed, int) and seed >= 0):
+                raise t.err("seeds", f"= {seeds!r} is not allowed: integers >= 0")
+            sens, act, plant = (dict(parts[k]) for k in ("sensing", "actuation", "plant"))
+            if seed is not None:
+                if sens:
+                    sens["seed"] = seed
+                if plant:
+                    plant["seed"] = seed
+            unknown = sorted(set(plant) - set(PLANT_KEYS) - {"seed"})
+            if unknown:
+                raise t.err("plant", f"has unknown key(s) {unknown}; allowed: {PLANT_KEYS}")
+            try:
+                Sensing(**sens)
+                Actuation(**act)
+                perturbed(nominal, **plant)
+            except (TypeError, ValueError) as err:
+                raise t.err(f"{name!r}", f"is not allowed: {err}") from None
+            out.append(
+                ImperfectionSpec(
+                    name, _freeze_items(sens), _freeze_items(act), _freeze_items(plant), seed
+                )
+            )
+    names = [(imp.name, imp.seed) for imp in out]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{file}: [[imperfection]] names repeat: {[n for n, _ in names]}")
+    return tuple(out)
+
+
+def _freeze_items(d: dict) -> Params:
+    return tuple((k, _freeze(v)) for k, v in sorted(d.items()))
 
 
 def _check_model(model: ModelSpec, file: str) -> None:
