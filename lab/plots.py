@@ -253,13 +253,14 @@ def _push_maps(study, table: pd.DataFrame, folder: Path) -> list[Path]:
     out = []
     for key, g in t.groupby(groups, sort=True):
         link, at, sign = key[:3]
-        where = f"link {link} at {at:g}, {'forward' if sign > 0 else 'backward'}"
+        side = "from behind" if sign > 0 else "from the front"
+        where = f"push on link {link} at {at:g} of its length, {side}"
         if len(key) > 3:
             where += f", {key[3]}"
         name = _slug(
             "push_map", f"link{link}", f"at{at:g}", "fwd" if sign > 0 else "back", *key[3:]
         )
         out.append(
-            robustness.plot_push_map(g, folder / f"{name}.png", model, f"{study.title}: {where}")
+            robustness.plot_push_map(g, folder / f"{name}.png", model, f"{study.name}: {where}")
         )
     return out

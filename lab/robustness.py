@@ -48,15 +48,24 @@ def plot_push_map(table: pd.DataFrame, path: str | Path, model=None, title: str 
     path = Path(path)
     fig, ax = plt.subplots(figsize=(7.0, 4.8))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    styles = ["-", "--", "-.", ":"]
     groups = list(table.groupby(["controller", "variant"], sort=True))
     for i, ((ctrl, variant), df) in enumerate(groups):
         label = ctrl if variant == "default" else f"{ctrl} ({variant})"
         grid = df.pivot_table(index="force_N", columns="duration_s", values="survived")
         F, T = np.meshgrid(grid.index.to_numpy(), grid.columns.to_numpy(), indexing="ij")
-        color = colors[i % len(colors)]
-        ax.contourf(T, F, grid.to_numpy(float), levels=[0.5, 1.5], colors=[color], alpha=0.12)
-        ax.contour(T, F, grid.to_numpy(float), levels=[0.5], colors=[color], linewidths=1.8)
-        ax.plot([], [], color=color, lw=1.8, label=label)
+        color, style = colors[i % len(colors)], styles[i % len(styles)]
+        ax.contourf(T, F, grid.to_numpy(float), levels=[0.5, 1.5], colors=[color], alpha=0.08)
+        ax.contour(
+            T,
+            F,
+            grid.to_numpy(float),
+            levels=[0.5],
+            colors=[color],
+            linewidths=2.0,
+            linestyles=[style],
+        )
+        ax.plot([], [], color=color, ls=style, lw=2.0, label=label)
     if model is not None:
         ref = lip_reference(model)
         T = np.geomspace(table["duration_s"].min(), table["duration_s"].max(), 200)
@@ -68,10 +77,12 @@ def plot_push_map(table: pd.DataFrame, path: str | Path, model=None, title: str 
             label="LIP ankle strategy, m g d / (z_c (1 - e^{-wT}))",
         )
     ax.set_xscale("log")
+    ax.set_yscale("log")
     ax.set_xlabel("push duration [s]")
     ax.set_ylabel("push force [N]")
-    ax.set_ylim(0, float(table["force_N"].max()))
-    ax.set_title(title or "survival region per controller (inside the curve: recovered)")
+    ax.set_ylim(float(table["force_N"].min()), float(table["force_N"].max()))
+    ax.set_title(title or "survival region per controller", fontsize=10)
+    ax.text(0.01, 0.01, "below each curve: recovered", transform=ax.transAxes, fontsize=8)
     ax.legend(fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
