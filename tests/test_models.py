@@ -2,6 +2,8 @@
 the paper's published LQR gain."""
 
 import math
+import tomllib
+from pathlib import Path
 
 import control
 import numpy as np
@@ -146,6 +148,10 @@ def test_lqr_gain_equals_paper_K_LQR(fig4):
     """Section III: Fig. 4's model with Q = diag(1e4, 1e6, 1, 10), R = diag(100, 100)
     gives the published K_LQR; the paper prints four significant digits, so 0.1 %."""
     K_text = np.array([[1383.0, 347.6, 508.2, 151.0], [299.2, 366.6, 131.6, 77.62]])
+    # the data the tables read carries the same transcription
+    paper = tomllib.loads((Path(__file__).parents[1] / "data" / "paper.toml").read_text())
+    np.testing.assert_array_equal(np.array(paper["lqr"]["K_LQR"]), K_text)
+    assert paper["lqr"]["Q_diag"] == [1e4, 1e6, 1.0, 10.0]
     A, B = fig4.linearize()
     K, _, _ = control.lqr(A, B, np.diag([1e4, 1e6, 1, 10]), np.diag([100, 100]))
     np.testing.assert_allclose(K, K_text, rtol=1e-3)
