@@ -14,6 +14,7 @@ Compiled rollouts are cached per controller, so a sweep compiles each once.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import functools
 import gc
 import os
@@ -26,9 +27,9 @@ import casadi as ca
 _CACHE: weakref.WeakKeyDictionary[object, dict] = weakref.WeakKeyDictionary()
 
 # CasADi's shell JIT writes its .c/.o/.so files to a work directory, the current one
-# by default, and removes them only when a Function is destroyed, which many exits
-# skip.  Each process gets its own folder; at exit the compiled Functions are
-# dropped first (so CasADi removes its files) and then the folder.
+# by default, and removes them when a Function is destroyed.  Each process gets its
+# own folder; at exit the cached Functions are dropped (CasADi removes their files)
+# and the folder goes if nothing else still holds a compiled Function.
 _JIT_DIR = tempfile.mkdtemp(prefix="balance-lab-jit-")
 ca.GlobalOptions.setTempWorkDir(_JIT_DIR + os.sep)
 
@@ -38,7 +39,8 @@ def _remove_jit_dir() -> None:
     _CACHE.clear()
     _PAIRS.clear()
     gc.collect()
-    shutil.rmtree(_JIT_DIR, ignore_errors=True)
+    with contextlib.suppress(OSError):
+        os.rmdir(_JIT_DIR)
 
 
 @functools.cache
