@@ -114,9 +114,10 @@ def ranking(table: pd.DataFrame, reference: str = "ideal") -> pd.DataFrame:
         for c, v in zip(out["controller"], out["variant"])
     ]
     out["fraction_of_ideal"] = out["max_impulse_Ns"] / out["ideal_max_impulse_Ns"]
+    # NaN (the search failed at its low end, or erred) ranks last
     out["rank"] = (
         out.groupby("imperfection")["max_impulse_Ns"]
-        .rank(ascending=False, method="min")
+        .rank(ascending=False, method="min", na_option="bottom")
         .astype(int)
     )
     order = {name: i for i, name in enumerate(dict.fromkeys(table["imperfection"]))}

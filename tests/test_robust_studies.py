@@ -138,6 +138,9 @@ def test_ranking_from_a_constructed_table():
     assert r.loc[("noise", "a"), "rank"] == 1  # 7.0 beats b's median of 6.0
     assert r.loc[("noise", "b"), "fraction_of_ideal"] == pytest.approx(6.0 / 20.0)
     assert math.isclose(r.loc[("noise", "a"), "ideal_max_impulse_Ns"], 10.0)
+    # a search that failed at its low end (NaN) ranks last instead of breaking the table
+    t.loc[1, "max_impulse_Ns"] = math.nan
+    assert ranking(t).set_index(["imperfection", "controller"]).loc[("ideal", "b"), "rank"] == 2
 
 
 def test_push_map_plot_is_written(tmp_path):
