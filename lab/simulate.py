@@ -167,7 +167,7 @@ def simulate(
     sensing = sensing or Sensing()
     actuation = actuation or Actuation()
     if not (sensing.ideal and actuation.ideal):
-        t, X, tau, mon, info, k = _run_imperfect(
+        X, tau, mon, info, k = _run_imperfect(
             model,
             controller,
             x0,
@@ -345,6 +345,43 @@ def _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k, dt, stop=None):
 COMPILED_MEASUREMENT = True
 
 
+@dataclass
+class _Imperfect:
+    """Everything an imperfect trial needs, set up once (see :func:`_run_imperfect`)."""
+
+    model: Any
+    controller: Any
+    continuous: bool
+    x0: np.ndarray
+    fx: np.ndarray
+    p: np.ndarray
+    W: np.ndarray
+    at: np.ndarray
+    dt: float
+    n_sub: int  # simulation steps per control period
+    k: int  # simulation steps per record
+    act: np.ndarray  # [torque limit; rate limit; 1 / lag]
+    lagged: bool
+    meas: Measurement
+    owner: Any  # the compile cache's owner
+    key: tuple
+
+    @property
+    def n_steps(self) -> int:
+        return self.fx.shape[1]
+
+    def start(self) -> np.ndarray:
+        """[x0; z0; tau_a0]: the robot stood still at x0 before the trial, so the
+        controller and the actuator start there."""
+        m, nq = self.model, self.model.nq
+        z0 = np.zeros(0)
+        if self.continuous:
+            z0 = np.asarray(self.controller.initial_state(self.x0), float).ravel()
+        lim = self.act[: m.nu]
+        hold = np.clip(m.bias(self.x0[:nq], np.zeros(nq)), -lim, lim)
+        return np.concatenate([self.x0, z0, hold if self.lagged else np.zeros(0)])
+
+
 def _run_imperfect(
     model, controller, x0, fx, p, W, at, dt, record_dt, sensing, actuation, stop=None
 ):
@@ -352,186 +389,139 @@ def _run_imperfect(
 
     Every control period the controller sees ``Measurement.observe(x)``; continuous
     controllers keep integrating their own state with the plant, the measurement held.
-    The actuator starts at the static torque holding ``x0`` (the robot stood still).
+    Returns ``(X, tau, monitor, info, k)`` on the common record.
     """
     continuous = controller.kind == "continuous"
     if continuous:
         period = actuation.control_period_s or 1e-3
     else:  # a sampled controller keeps its own period (control_period_s is for the others)
         period = controller.period_s
-    n_steps = fx.shape[1]
     n_sub = int(round(period / dt))
     if n_sub < 1 or not math.isclose(n_sub * dt, period, rel_tol=1e-9):
         raise ValueError(
             f"control period {period!r} s is not allowed with dt = {dt!r}: it must be a "
             "whole number of simulation steps"
         )
-    n_ch = W.shape[1]
+    n_steps, n_ch = fx.shape[1], W.shape[1]
     limits = actuation.limits(model.nu)
     lagged = actuation.lag_s > 0
-    act = np.concatenate([*limits, [1.0 / actuation.lag_s if lagged else 0.0]])
-    step, out_fn, info_names = rollout.measured(
-        model, controller if continuous else None, dt, n_ch, lagged
+    s = _Imperfect(
+        model=model,
+        controller=controller,
+        continuous=continuous,
+        x0=x0,
+        fx=fx,
+        p=p,
+        W=W,
+        at=at,
+        dt=dt,
+        n_sub=n_sub,
+        k=_record_stride(n_steps, dt, record_dt, n_sub),
+        act=np.concatenate([*limits, [1.0 / actuation.lag_s if lagged else 0.0]]),
+        lagged=lagged,
+        meas=Measurement(sensing, model.nq, period, x_before=x0),
+        owner=rollout.owner(controller, model) if continuous else model,
+        key=("measured", dt, n_ch, lagged),
     )
-    k = _record_stride(n_steps, dt, record_dt, n_sub)
-    owner = rollout.owner(controller, model) if continuous else model
-    key = ("measured", dt, n_ch, lagged)
-    nz = controller.nz if continuous else 0
-    n_act = model.nu if lagged else 0
-    nxs = model.nx + nz + n_act
-    chunk = rollout.measured_chunk(step, nxs, n_ch, k, owner, key)
-    meas = Measurement(sensing, model.nq, period, x_before=x0)
-    _, jump, _ = rollout.plant(model, dt, n_ch)
     if continuous and COMPILED_MEASUREMENT and n_steps % n_sub == 0:
-        return _run_imperfect_compiled(
-            model,
-            controller,
-            x0,
-            fx,
-            p,
-            W,
-            at,
-            dt,
-            record_dt,
-            meas,
-            act,
-            lagged,
-            n_sub,
-            k,
-            out_fn,
-            info_names,
-            owner,
-            key,
-        )
+        X, Y, U, mon, infos = _imperfect_compiled(s)
+    else:
+        X, Y, U, mon, infos = _imperfect_loop(s, stop)
+    return _imperfect_outputs(s, X, Y, U, mon, infos, record_dt)
 
-    # the robot stood still at x0 before the trial: controller and actuator start there
-    z0 = np.asarray(controller.initial_state(x0), float).ravel() if continuous else np.zeros(0)
-    hold = np.clip(model.bias(x0[: model.nq], np.zeros(model.nq)), -limits[0], limits[0])
-    xs = np.concatenate([x0, z0, hold if n_act else np.zeros(0)])
-    if not continuous:
-        controller.reset(x0)
-    n_rec = n_steps // k
-    X = np.empty((nxs, n_rec + 1))
-    Y = np.empty((model.nx, n_rec + 1))
-    U = np.zeros((model.nu, n_rec + 1))
+
+def _imperfect_loop(s: _Imperfect, stop):
+    """The Python loop over control samples (any controller)."""
+    m = s.model
+    step, _, _ = rollout.measured(
+        m, s.controller if s.continuous else None, s.dt, s.W.shape[1], s.lagged
+    )
+    xs = s.start()
+    chunk = rollout.measured_chunk(step, len(xs), s.W.shape[1], s.k, s.owner, s.key)
+    _, jump, _ = rollout.plant(m, s.dt, s.W.shape[1])
+    if not s.continuous:
+        s.controller.reset(s.x0)
+    n_rec = s.n_steps // s.k
+    X = np.empty((len(xs), n_rec + 1))
+    Y = np.empty((m.nx, n_rec + 1))
+    U = np.zeros((m.nu, n_rec + 1))
     mon = np.empty((len(rollout.MONITOR_NAMES), n_rec))
     X[:, 0] = xs
     infos: list[dict] = []
-    p = p.copy()
-    for k0 in range(0, n_steps, n_sub):
+    p = s.p.copy()
+    for k0 in range(0, s.n_steps, s.n_sub):
         if p[:, k0].any():
-            xs[: model.nx] = np.array(jump(xs[: model.nx], p[:, k0], W, at)).ravel()
-            X[:, k0 // k] = xs
+            xs[: m.nx] = np.array(jump(xs[: m.nx], p[:, k0], s.W, s.at)).ravel()
+            X[:, k0 // s.k] = xs
             p[:, k0] = 0.0
-        y = meas.observe(xs[: model.nx])
-        u = np.zeros(model.nu)
-        if not continuous:
-            cmd = controller.control(k0 * dt, y)
+        y = s.meas.observe(xs[: m.nx])
+        u = np.zeros(m.nu)
+        if not s.continuous:
+            cmd = s.controller.control(k0 * s.dt, y)
             u = np.asarray(cmd.u, dtype=float).ravel()
             infos.append(dict(cmd.info))
-        k1 = min(k0 + n_sub, n_steps)
-        r0, r1 = k0 // k, k1 // k
-        roll = rollout.mapped_accum(chunk, r1 - r0, owner, ("mchunk", key, k))
-        seg, m = roll(xs, y, u, act, fx[:, k0:k1], p[:, k0:k1], W, at)
+        k1 = min(k0 + s.n_sub, s.n_steps)
+        r0, r1 = k0 // s.k, k1 // s.k
+        roll = rollout.mapped_accum(chunk, r1 - r0, s.owner, ("mchunk", s.key, s.k))
+        seg, mk = roll(xs, y, u, s.act, s.fx[:, k0:k1], p[:, k0:k1], s.W, s.at)
         seg = np.array(seg)
         X[:, r0 + 1 : r1 + 1] = seg
         Y[:, r0 : r1 + 1] = y[:, None]
         U[:, r0 : r1 + 1] = u[:, None]
-        mon[:, r0:r1] = np.array(m)
+        mon[:, r0:r1] = np.array(mk)
         xs = seg[:, -1]
-        if not continuous and _failed(stop, X, mon, model.nq, r0, r1, k, dt):
+        if not s.continuous and _failed(stop, X, mon, m.nq, r0, r1, s.k, s.dt):
             X[:, r1 + 1 :] = np.nan
             mon[:, r1:] = np.nan
             break
-
-    r = 1
-    k_out = _record_stride(n_steps, dt, record_dt)
-    if k_out % k == 0:
-        r = k_out // k
-    outputs = rollout.mapped(out_fn, n_rec + 1, owner, ("mout", key))
-    out = outputs(X, Y, U, act, _at_records(fx, k), W, at)
-    info = {name: np.array(o).ravel() for name, o in zip(info_names, out[5:])}
-    if infos:
-        keys = sorted({key_ for d in infos for key_ in d})
-        idx = np.minimum(np.arange(n_rec + 1) * k // n_sub, len(infos) - 1)
-        for key_ in keys:
-            info[key_] = np.array([d.get(key_, np.nan) for d in infos], dtype=float)[idx]
-    for i in range(model.nx):
-        info[f"y{i}"] = Y[i]
-    info["_cop"], info["_fn"], info["_ft"] = (np.array(o).ravel() for o in out[1:4])
-    info["_com"] = np.array(out[4]).T
-    tau = np.array(out[0]).T
-    X, tau, mon, info = _decimate(X, tau, mon, info, r)
-    return None, X, tau, mon, info, k * r
+    return X, Y, U, mon, infos
 
 
-def _run_imperfect_compiled(
-    model,
-    controller,
-    x0,
-    fx,
-    p,
-    W,
-    at,
-    dt,
-    record_dt,
-    meas,
-    act,
-    lagged,
-    n_sub,
-    k,
-    out_fn,
-    info_names,
-    owner,
-    key,
-):
-    """:func:`_run_imperfect` for a continuous controller, with no Python per sample."""
-    n_steps = fx.shape[1]
-    n_samples = n_steps // n_sub
-    per = n_sub // k
-    nq, nx = model.nq, model.nx
-    s = meas.s
+def _imperfect_compiled(s: _Imperfect):
+    """The same trial for a continuous controller, with no Python per sample: the
+    delay line, the noise and the rates are inside the rollout."""
+    m, meas = s.model, s.meas
+    nq, nx = m.nq, m.nx
+    n_samples = s.n_steps // s.n_sub
+    fd = meas.s.velocity == "finite_difference"
     sample = rollout.measured_samples(
-        model,
-        controller,
-        dt,
-        W.shape[1],
-        n_sub,
-        k,
-        meas.n_delay,
-        s.velocity == "finite_difference",
-        lagged,
-        meas.T,
+        m, s.controller, s.dt, s.W.shape[1], s.n_sub, s.k, meas.n_delay, fd, s.lagged, meas.T
     )
     # the same draws, in the same order, as Measurement.observe
     noise = np.empty((nx, n_samples))
     for j in range(n_samples):
-        noise[:nq, j] = meas.rng.normal(0.0, 1.0, nq) * s.noise_q_rad
-        noise[nq:, j] = meas.rng.normal(0.0, 1.0, nq) * s.noise_v_radps
-    z0 = np.asarray(controller.initial_state(x0), float).ravel()
-    hold = np.clip(model.bias(x0[:nq], np.zeros(nq)), -act[: model.nu], act[: model.nu])
-    aug0 = np.concatenate(
-        [x0, z0, hold if lagged else np.zeros(0), np.tile(x0, meas.n_delay), x0[:nq]]
-    )
+        noise[:nq, j] = meas.rng.normal(0.0, 1.0, nq) * meas.s.noise_q_rad
+        noise[nq:, j] = meas.rng.normal(0.0, 1.0, nq) * meas.s.noise_v_radps
+    aug0 = np.concatenate([s.start(), np.tile(s.x0, meas.n_delay), s.x0[:nq]])
     roll = rollout.mapped_accum(
-        sample, n_samples, owner, ("msample", key, n_sub, k, meas.n_delay, s.velocity)
+        sample, n_samples, s.owner, ("msample", s.key, s.n_sub, s.k, meas.n_delay, fd)
     )
-    aug, Xs, mon, Y = (np.array(a) for a in roll(aug0, noise, act, fx, p, W, at))
+    aug, Xs, mon, Y = (np.array(a) for a in roll(aug0, noise, s.act, s.fx, s.p, s.W, s.at))
     X = np.hstack([Xs, aug[: Xs.shape[0], -1:]])
-    Y = np.hstack([np.repeat(Y, per, axis=1), Y[:, -1:]])
+    Y = np.hstack([np.repeat(Y, s.n_sub // s.k, axis=1), Y[:, -1:]])
+    return X, Y, np.zeros((m.nu, X.shape[1])), mon, []
+
+
+def _imperfect_outputs(s: _Imperfect, X, Y, U, mon, infos, record_dt):
+    """Torques, CoP, forces and info on the records, then the common record stride."""
+    m = s.model
+    _, out_fn, info_names = rollout.measured(
+        m, s.controller if s.continuous else None, s.dt, s.W.shape[1], s.lagged
+    )
     n_rec = X.shape[1] - 1
-    U = np.zeros((model.nu, n_rec + 1))
-    outputs = rollout.mapped(out_fn, n_rec + 1, owner, ("mout", key))
-    out = outputs(X, Y, U, act, _at_records(fx, k), W, at)
+    outputs = rollout.mapped(out_fn, n_rec + 1, s.owner, ("mout", s.key))
+    out = outputs(X, Y, U, s.act, _at_records(s.fx, s.k), s.W, s.at)
     info = {name: np.array(o).ravel() for name, o in zip(info_names, out[5:])}
-    for i in range(nx):
+    if infos:  # a sampled controller's info, held over each period
+        idx = np.minimum(np.arange(n_rec + 1) * s.k // s.n_sub, len(infos) - 1)
+        for key in sorted({key for d in infos for key in d}):
+            info[key] = np.array([d.get(key, np.nan) for d in infos], dtype=float)[idx]
+    for i in range(m.nx):
         info[f"y{i}"] = Y[i]
     info["_cop"], info["_fn"], info["_ft"] = (np.array(o).ravel() for o in out[1:4])
     info["_com"] = np.array(out[4]).T
     tau = np.array(out[0]).T
-    r = 1
-    k_out = _record_stride(n_steps, dt, record_dt)
-    if k_out % k == 0:
-        r = k_out // k
+    k_out = _record_stride(s.n_steps, s.dt, record_dt)
+    r = k_out // s.k if k_out % s.k == 0 else 1
     X, tau, mon, info = _decimate(X, tau, mon, info, r)
-    return None, X, tau, mon, info, k * r
+    return X, tau, mon, info, s.k * r
