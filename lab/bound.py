@@ -640,8 +640,10 @@ def _path_function(model, foot, friction, min_normal, limits, ranges, torso, mg)
     return fn, np.array(lb), np.array(ub)
 
 
-def _unpack(wv, nf, N_int, p):
-    i = 1
+def _unpack(wv, nf, N_int, p, start=1):
+    """Knot angles Q, rates V and inner coefficients C from the decision vector (the
+    bound's starts after its impulse variable, ``start=1``; a plan's at 0)."""
+    i = start
     Q = wv[i : i + nf * (N_int + 1)].reshape(N_int + 1, nf).T
     i += nf * (N_int + 1)
     V = wv[i : i + nf * (N_int + 1)].reshape(N_int + 1, nf).T

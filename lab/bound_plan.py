@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from lab.bound import _path_function, _physics_function, _poly_eval
+from lab.bound import _path_function, _physics_function, _poly_eval, _unpack
 from lab.failure import FailureCriteria
 from lab.params import check_positive
 
@@ -204,15 +204,8 @@ class RecoveryPlanner:
         stats = self._solver.stats()
         wv = np.array(sol["x"]).ravel()
         n, N, p = self._n, self._N, self._p
-        i = 0
-        Q = wv[i : i + n * (N + 1)].reshape(N + 1, n).T
-        i += n * (N + 1)
-        V = wv[i : i + n * (N + 1)].reshape(N + 1, n).T
-        i += n * (N + 1)
-        C = np.zeros((N, p - 1, n))
-        for j in range(p - 1):
-            C[:, j, :] = wv[i : i + n * N].reshape(N, n)
-            i += n * N
+        knots = _unpack(wv, n, N, p, start=0)
+        Q, V, C = knots["Q"], knots["V"], knots["C"]
         return RecoveryPlan(
             t0_s=float(t0),
             horizon_s=float(H),
