@@ -511,7 +511,9 @@ def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> 
     if not isinstance(ctrl_list, list) or not ctrl_list:
         raise ValueError(f"{file}: [[controller]] is missing: a study needs at least one")
     controllers = tuple(
-        c for i, entry in enumerate(ctrl_list) for c in _controllers(entry, i, file, paper)
+        c
+        for i, entry in enumerate(ctrl_list)
+        for c in _controllers(entry, i, file, paper, _is_fig4(model))
     )
     seen = set()
     for c in controllers:
@@ -661,7 +663,14 @@ def _failure(data, file: str) -> Params:
     return _freeze(values)
 
 
-def _controllers(entry, i: int, file: str, paper: dict) -> list[ControllerSpec]:
+def _is_fig4(model: ModelSpec) -> bool:
+    """Is this the Fig. 4 model, the one the paper's published impulses are for?"""
+    p = params_dict(model.params)
+    fig4 = {"m1": 35.0, "m2": 35.0, "L1": 1.0, "L2": 1.0}
+    return model.builder == "double_pendulum" and all(p.get(k, v) == v for k, v in fig4.items())
+
+
+def _controllers(entry, i: int, file: str, paper: dict, fig4: bool = True) -> list[ControllerSpec]:
     t = _Table(entry, f"[[controller]] #{i + 1} ", file)
     name = t.get("name", None, str)
     if not name:
@@ -678,7 +687,8 @@ def _controllers(entry, i: int, file: str, paper: dict) -> list[ControllerSpec]:
             f"= {paper_key!r} is not allowed: data/paper.toml has "
             f"{', '.join(paper.get('max_impulse', {}))}",
         )
-    if paper_key is None and name in paper.get("max_impulse", {}):
+    # the paper's numbers are for the Fig. 4 model: attach them by default only there
+    if paper_key is None and fig4 and name in paper.get("max_impulse", {}):
         paper_key = name
     for k, values in sweep.items():
         if not isinstance(values, list) or not values:

@@ -4,6 +4,7 @@ paper's data as transcribed in data/paper.toml."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -250,3 +251,13 @@ def test_defaults_are_written_out_so_equal_controllers_are_one_case(tmp_path):
     assert pa == pb
     assert pa["k_CoP"] == 100.0 and isinstance(pb["k_CoP"], float)
     assert pa["foot_m"] == [-0.1, 0.1]
+
+
+def test_the_papers_impulses_attach_only_to_the_fig4_model():
+    """Section III.A's 23 and 21 N s are for the Fig. 4 model; the Table II model of
+    paper-fig10 must not carry them."""
+    fig10 = S.load("paper-fig10")
+    assert all(c.paper is None for c in fig10.controllers)
+    assert math.isnan(S.paper_max_impulse(None)[0])
+    fig6 = S.load("paper-fig6")
+    assert {c.name: c.paper for c in fig6.controllers}["copr"] == "copr"
