@@ -211,6 +211,11 @@ def _plots_of_kind(kind, study, table, store, folder) -> list[Path]:
             outcome = "recovered" if _survived(row["survived"]) else f"failed: {row['failure']}"
             title = f"{row['controller']} ({row['variant']}): {push_label(row)}, {outcome}"
             out.append(plot_response(frame, folder / f"{name}.png", title, foot))
+    elif kind == "animation":  # stick figures, one panel per controller (lab.animate)
+        from lab import animate
+
+        t_end = min(3.0, study.simulation.t_final_s)
+        out.append(animate.animate_study(study.path, folder / f"{study.name}.gif", t_end=t_end))
     elif kind == "push_map":
         out += _push_maps(study, table, folder)
     elif kind == "ranking":

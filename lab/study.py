@@ -49,7 +49,7 @@ STANDARD_T_FINAL_S = 5.0
 
 MODEL_BUILDERS = ("double_pendulum", "planar_biped")
 DISTURBANCE_KINDS = ("impulse", "push")
-PLOT_KINDS = ("bars", "response", "compare", "sweep", "push_map", "ranking")
+PLOT_KINDS = ("bars", "response", "compare", "sweep", "push_map", "ranking", "animation")
 
 Params = tuple[tuple[str, Any], ...]
 
@@ -503,6 +503,8 @@ def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> 
     o.finish()
     if "bars" in output.plots and search is None:
         raise o.err("plots", "'bars' (the Fig. 6 look-alike) needs a [search] study")
+    if "animation" in output.plots and search is not None:
+        raise o.err("plots", "'animation' needs a grid study (fixed pushes, no [search])")
     for p in ("response", "compare"):
         if p in output.plots and not output.trajectories:
             raise o.err("plots", f"{p!r} needs [output] trajectories = true")

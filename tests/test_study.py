@@ -261,3 +261,15 @@ def test_the_papers_impulses_attach_only_to_the_fig4_model():
     assert math.isnan(S.paper_max_impulse(None)[0])
     fig6 = S.load("paper-fig6")
     assert {c.name: c.paper for c in fig6.controllers}["copr"] == "copr"
+
+
+def test_animation_output_needs_a_grid_study():
+    data = {
+        "disturbance": {"kind": "impulse"},
+        "search": {},
+        "controller": [{"name": "copr"}],
+        "output": {"plots": ["animation"]},
+    }
+    with pytest.raises(ValueError, match="'animation' needs a grid study"):
+        S.from_dict(data, file="a.toml")
+    assert "animation" in S.load("paper-fig9").output.plots
