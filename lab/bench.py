@@ -91,14 +91,19 @@ def bench_controllers(repeats: int = 3) -> list[str]:
             lines.append(f"{name:<44} continuous: compiled into the rollout, no per-step cost")
             continue
         samples: list[float] = []
+        walls: list[float] = []
         for _ in range(repeats):
+            t0 = time.perf_counter()
             traj = simulate(model, ctrl, Impulse(17.0))
+            walls.append(time.perf_counter() - t0)
             if "solve_us" in traj.info:
                 # info is held over each control period: one value per sample
-                per = int(round(ctrl.period_s / traj.meta["record_dt"]))
+                per = max(1, int(round(ctrl.period_s / traj.meta["record_dt"])))
                 samples.extend(traj.info["solve_us"][:-1:per] * 1e-6)
         if samples:
             lines.append(summary(f"{name}: solve time per sample", samples, 1e-6, "us"))
+        else:  # no per-sample solve time reported (nmpc plans): the whole trial
+            lines.append(summary(f"{name}: wall time per 5 s trial", walls, 1.0, "s"))
     return lines
 
 
