@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import math
+import os
 import sys
 import tomllib
 
@@ -348,6 +349,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"balance-lab: error: {err}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `balance-lab list | head`: the reader left, say nothing
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":
