@@ -72,7 +72,9 @@ def test_imperfections_change_the_result_and_seeds_repeat_on_any_executor(store_
             ],
         )
     )
-    serial = run(st, out=store_dir / "a")["noisy"]
+    ideal_lqr = S.from_dict(dict(IDEAL, controller=[{"name": "lqr"}]))
+    both = run(st, ideal_lqr, out=store_dir / "a")
+    serial, ideal = both["noisy"], both["ideal"]
     with R.make_executor(jobs=2) as (pool, _, window):
         pooled = run(st, out=store_dir / "b", executor=pool, window=window)["noisy"]
     pd.testing.assert_frame_equal(
@@ -80,8 +82,8 @@ def test_imperfections_change_the_result_and_seeds_repeat_on_any_executor(store_
         pooled.drop(columns=list(R.TIMING_COLUMNS) + ["case_key"], errors="ignore"),
     )
     assert list(serial["seed"].fillna(-1)) == [0, 1, -1, -1]
-    # lqr survives 8.5 N s ideally (to 0.5 N s: 8.5); every imperfection moves it
-    assert (serial["max_impulse_Ns"] != 8.5).all()
+    # every imperfection moves the largest survivable impulse off the ideal one
+    assert (serial["max_impulse_Ns"] != ideal["max_impulse_Ns"].iloc[0]).all()
     assert serial["paper_note"].eq("the paper has no imperfect case").all()
 
 
