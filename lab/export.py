@@ -173,6 +173,7 @@ def summary(table: pd.DataFrame, max_rows: int = 12) -> pd.DataFrame:
         cols = [
             "controller",
             "variant",
+            *[c for c in ("imperfection", "seed") if c in table],
             "max_impulse_Ns",
             "paper_max_impulse_Ns",
             "first_failure",
@@ -194,8 +195,9 @@ def summary(table: pd.DataFrame, max_rows: int = 12) -> pd.DataFrame:
                 "variant": v,
                 "cases": len(g),
                 "survived": len(ok),
-                "largest_survived_Ns": ok["impulse_Ns"].max() if len(ok) else math.nan,
-                "smallest_failed_Ns": bad["impulse_Ns"].min() if len(bad) else math.nan,
+                # |impulse|: a push from the front is negative
+                "largest_survived_Ns": ok["impulse_Ns"].abs().max() if len(ok) else math.nan,
+                "smallest_failed_Ns": bad["impulse_Ns"].abs().min() if len(bad) else math.nan,
             }
         )
     return pd.DataFrame(rows)
