@@ -24,6 +24,16 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 
+def save(fig, path) -> Path:
+    """Lay out, write (creating the folder) and close a figure; return its path."""
+    path = Path(path)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def _survived(v) -> bool:
     return isinstance(v, (bool, np.bool_)) and bool(v)
 
@@ -76,10 +86,7 @@ def plot_bars(table: pd.DataFrame, path: Path, title: str = "") -> Path:
     ax.legend(fontsize=8, loc="upper left")
     top = np.nanmax(np.concatenate([ours, paper, np.asarray(bound, dtype=float), [1.0]]))
     ax.set_ylim(0, 1.3 * top)  # room for the legend above the bars and the bound
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def _series(frame: pd.DataFrame, prefix: str, suffix: str) -> list[str]:
@@ -122,10 +129,7 @@ def plot_response(frame: pd.DataFrame, path: Path, title: str, foot=(-0.1, 0.1))
     for ax in axes[:2]:
         ax.legend(fontsize=8)
     axes[0].set_title(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def plot_compare(frames: dict[str, pd.DataFrame], path: Path, title: str, foot=(-0.1, 0.1)):
@@ -150,10 +154,7 @@ def plot_compare(frames: dict[str, pd.DataFrame], path: Path, title: str, foot=(
         ax.set_xlabel("time [s]")
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def plot_sweep(table: pd.DataFrame, path: Path, title: str, foot=(-0.1, 0.1)) -> Path:
@@ -169,10 +170,7 @@ def plot_sweep(table: pd.DataFrame, path: Path, title: str, foot=(-0.1, 0.1)) ->
     ax.set_ylabel("peak |CoP| [m]  (x: failed)")
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def _slug(*parts) -> str:

@@ -45,7 +45,8 @@ def plot_push_map(table: pd.DataFrame, path: str | Path, model=None, title: str 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    path = Path(path)
+    from lab.plots import save
+
     fig, ax = plt.subplots(figsize=(7.0, 4.8))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     styles = ["-", "--", "-.", ":"]
@@ -84,11 +85,7 @@ def plot_push_map(table: pd.DataFrame, path: str | Path, model=None, title: str 
     ax.set_title(title or "survival region per controller", fontsize=10)
     ax.text(0.01, 0.01, "below each curve: recovered", transform=ax.transAxes, fontsize=8)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def ranking(table: pd.DataFrame, reference: str = "ideal") -> pd.DataFrame:
@@ -133,7 +130,8 @@ def plot_ranking(rank: pd.DataFrame, path: str | Path, title: str = "") -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    path = Path(path)
+    from lab.plots import save
+
     imps = list(dict.fromkeys(rank["imperfection"]))
     ctrls = list(
         dict.fromkeys(
@@ -157,8 +155,4 @@ def plot_ranking(rank: pd.DataFrame, path: str | Path, title: str = "") -> Path:
     ax.set_ylabel("largest survivable impulse [N s]")
     ax.set_title(title or "ranking under each imperfection")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save(fig, path)
