@@ -46,13 +46,25 @@ def available() -> list[str]:
 
 
 def parameters(name: str) -> dict[str, object]:
-    """The parameters ``name`` accepts and their defaults."""
-    sig = inspect.signature(_factory(name))
-    return {
+    """The parameters ``name`` accepts and their defaults.  A class whose ``__init__``
+    passes ``**kwargs`` on to its base class also accepts the base's parameters, so a
+    variant names only what it adds (``controllers.copr_hip`` does this)."""
+    return _parameters(_factory(name))
+
+
+def _parameters(factory) -> dict[str, object]:
+    sig = inspect.signature(factory)
+    own = {
         p.name: p.default
         for i, p in enumerate(sig.parameters.values())
         if i > 0 and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
     }
+    forwards = any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values())
+    if forwards and inspect.isclass(factory):
+        base = next((b for b in factory.__mro__[1:] if "__init__" in vars(b)), object)
+        if base is not object:
+            return {**_parameters(base), **own}
+    return own
 
 
 def _factory(name: str):
