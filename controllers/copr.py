@@ -136,6 +136,12 @@ class CoPRegulator:
         lo, hi = self.foot_m
         return star, ca.fmin(ca.fmax(star, lo), hi)
 
+    def allocate(self, q, v, tau_d, cop_d):
+        """The reference torque handed to Eqs. (9)-(10).  The paper's regulator hands on
+        Eq. (6)'s ``tau_d`` unchanged; a variant (``controllers.copr_hip``) overrides
+        this one method to share ``tau_d`` out differently once ``CoP^d`` is known."""
+        return tau_d
+
     def terms(self, x, z, x_CM_des=None) -> dict:
         """Every term of Fig. 3 at state ``x`` and torque ``z``: tau_d (Eq. 6),
         CoP* and CoP^d, D, E, F (Eq. 8), u_CoP (Eq. 9), u_posture (Eq. 10) and
@@ -145,6 +151,7 @@ class CoPRegulator:
         tau = z
         tau_d = self.reference_torque(q, v, x, x_CM_des)
         star, cop_d = self.desired_cop(q, v, tau, tau_d)
+        tau_d = self.allocate(q, v, tau_d, cop_d)
         D, E, F = self.model.fn.cop_rate_terms(q, v, tau)
         cop = self.model.fn.cop(q, v, tau)
         E_pinv = _pinv_row(E)
