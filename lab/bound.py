@@ -392,8 +392,9 @@ def recoverability_bound(
     ``horizon_s`` while the CoP (Eq. 5) stays in ``foot`` and the foot stays down.
 
     ``friction``: Coulomb coefficient of the cone ``|f_t| <= mu F_normal``; None (the
-    default, as in :class:`FailureCriteria`) leaves friction unlimited and reports the
-    ratio needed.  ``joint_range_rad``: per-joint (lo, hi), None entries (and the
+    default) takes ``criteria.friction``, the simulator's own "slip" rule, and where
+    that is None too (as in :class:`FailureCriteria`) friction is unlimited and the
+    ratio needed is reported.  ``joint_range_rad``: per-joint (lo, hi), None entries (and the
     default) are the failure criteria's ``+-max_joint_rad``.  ``torque_limit_Nm``: a
     number limits every joint above the ankle (default ``HIP_TORQUE_LIMIT_NM``); a
     sequence gives one limit per joint (None = unbounded; the ankle is bounded by the
@@ -419,6 +420,8 @@ def recoverability_bound(
     lo_f, hi_f = (float(x) for x in foot)
     if not (math.isfinite(lo_f) and math.isfinite(hi_f) and lo_f < 0.0 < hi_f):
         raise ValueError(f"foot = {foot!r} is not allowed: it must be (lo, hi), lo < 0 < hi")
+    if friction is None:  # one rule with the simulator: the criteria's cone, if any
+        friction = criteria.friction
     if friction is not None:
         friction = check_positive("friction", friction)
     min_normal = criteria.min_normal_N if min_normal_N is None else float(min_normal_N)

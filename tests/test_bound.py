@@ -304,7 +304,26 @@ def test_friction_cone(fig4, base):
     assert np.max(np.abs(res.f_tangent[loaded]) / res.f_normal[loaded]) < 1.0 + 2e-2
 
 
-@pytest.mark.parametrize("name", ["lqr", "lqr_sat", "copr"])
+def test_the_failure_rules_friction_is_the_bounds_default(fig4, coarse):
+    """One rule for the bound and the simulator: criteria with a Coulomb cone give the
+    same program as the explicit ``friction`` (the same number, to IPOPT's tolerance),
+    its optimum holds the cone where the frictionless one does not, and an explicit
+    value still wins."""
+    rule = lab.FailureCriteria(friction=0.8)
+    kw = dict(intervals=30, warm_start=coarse)
+    by_rule = recoverability_bound(fig4, criteria=rule, **kw)
+    explicit = recoverability_bound(fig4, friction=0.8, **kw)
+    assert by_rule.impulse_Ns == pytest.approx(explicit.impulse_Ns, rel=1e-6)
+    assert by_rule.options["friction"] == 0.8
+    assert coarse.friction_needed > 0.8  # the cone binds: unlimited friction is used ...
+    loaded = by_rule.f_normal > 0.05 * 70 * G  # ... and held here (tolerance as above)
+    ratio = np.abs(by_rule.f_tangent[loaded]) / by_rule.f_normal[loaded]
+    assert ratio.max() < 0.8 + 2e-2
+    wins = recoverability_bound(fig4, criteria=rule, friction=5.0, intervals=30, warm_start=None)
+    assert wins.options["friction"] == 5.0
+
+
+@pytest.mark.parametrize("name", ["lqr", "lqr_sat", "copr", "copr_hip"])
 def test_no_controller_survives_more_than_the_bound(fig4, base, name):
     """Each controller fails at the bound + 2 % + 0.1 N s: 2 % covers the bound's
     discretization deficit (convergence from below; the extrapolation of the refinement
