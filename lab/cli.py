@@ -198,7 +198,8 @@ def _max_impulse(args) -> int:
         },
         "model": {"builder": builder, "params": model_params},
         "disturbance": {"kind": "impulse", "link": args.link, "at_frac": args.at_frac},
-        "failure": {"foot_m": list(args.foot)},
+        "failure": {"foot_m": list(args.foot)}
+        | ({} if args.friction is None else {"friction": args.friction}),
         "search": {
             "low_Ns": args.low,
             "high_Ns": args.high,
@@ -328,6 +329,13 @@ def build_parser(modules=CLI_MODULES) -> argparse.ArgumentParser:
     mi.add_argument("--link", type=int, default=-1, help="pushed link (-1: the top one)")
     mi.add_argument("--at-frac", type=float, default=0.5, help="point along the link (0.5)")
     mi.add_argument("--foot", type=float, nargs=2, default=(-0.1, 0.1), metavar=("LO", "HI"))
+    mi.add_argument(
+        "--friction",
+        type=float,
+        default=None,
+        metavar="MU",
+        help="Coulomb coefficient of the ground: slipping fails the trial (none)",
+    )
     _common(mi)
     mi.set_defaults(func=_max_impulse)
 

@@ -18,6 +18,7 @@ import pytest
 import controllers
 from lab import cli
 from lab.disturbances import Impulse
+from lab.failure import FailureCriteria
 from lab.models import double_pendulum
 from lab.simulate import simulate
 
@@ -90,6 +91,22 @@ def test_max_impulse_prints_the_number_last(tmp_path, capsys):
     ctrl = controllers.make("lqr", model)
     assert simulate(model, ctrl, Impulse(value)).recovered
     assert not simulate(model, ctrl, Impulse(value + 0.5)).recovered
+
+
+def test_max_impulse_with_friction_judges_slipping(tmp_path, capsys):
+    # copr at mu = 0.3 slips long before its 23.6 N s without a cone
+    args = ["max-impulse", "copr", "--friction", "0.3", "--resolution", "0.5", "--high", "20"]
+    code = cli.main(args + ["--probes", "5", "--out", str(tmp_path), "--jobs", "1", "--quiet"])
+    assert code == 0
+    value = float(capsys.readouterr().out.strip().splitlines()[-1])
+    # Oracle: the simulator with the same Coulomb rule, at the number and one step above.
+    model = double_pendulum()
+    ctrl = controllers.make("copr", model)
+    rule = FailureCriteria(friction=0.3)
+    assert simulate(model, ctrl, Impulse(value), criteria=rule).recovered
+    above = simulate(model, ctrl, Impulse(value + 0.5), criteria=rule)
+    assert above.failure == "slip"
+    assert simulate(model, ctrl, Impulse(value + 0.5)).recovered  # the cone decided it
 
 
 def test_value_and_model_parsing():
