@@ -56,7 +56,9 @@ def bench_simulator(repeats: int = 7, t_final: float = 5.0, dt: float = 1e-4) ->
 
     model = double_pendulum()
     lines = [f"closed-loop simulation, double pendulum, {t_final} s at dt = {dt} s, RK4"]
-    for name in ("lqr", "copr"):
+    # copr_hip beside copr: the cost of its allocation; its Python loop would only
+    # repeat copr's comparison
+    for name in ("lqr", "copr", "copr_hip"):
         ctrl = controllers.make(name, model)
         simulate(model, ctrl, Impulse(10.0), t_final=t_final, dt=dt)  # compile once
         lines.append(
@@ -68,6 +70,8 @@ def bench_simulator(repeats: int = 7, t_final: float = 5.0, dt: float = 1e-4) ->
                 ),
             )
         )
+        if name == "copr_hip":
+            continue
         lines.append(
             summary(
                 f"{name}: same step, Python loop",

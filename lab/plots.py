@@ -50,9 +50,15 @@ def plot_bars(table: pd.DataFrame, path: Path, title: str = "") -> Path:
     x = np.arange(len(table))
     ours = table["max_impulse_Ns"].to_numpy(dtype=float)
     ax.bar(x, ours, width=0.55, color="#4c72b0", label="this lab")
+    tallest = max([v for v in ours if math.isfinite(v)] + [1.0])
     for i, v in enumerate(ours):
-        if math.isfinite(v):
-            ax.text(i, v + 0.3, f"{v:.1f}", ha="center", va="bottom", fontsize=8)
+        # the value inside the bar's top, so that a bound line just above stays clear
+        if math.isfinite(v) and v > 0.15 * tallest:
+            ax.text(
+                i, v - 0.01 * tallest, f"{v:.1f}", ha="center", va="top", fontsize=8, color="white"
+            )
+        elif math.isfinite(v):
+            ax.text(i, v + 0.01 * tallest, f"{v:.1f}", ha="center", va="bottom", fontsize=8)
     paper = table["paper_max_impulse_Ns"].to_numpy(dtype=float)
     have = np.isfinite(paper)
     if have.any():
@@ -66,12 +72,14 @@ def plot_bars(table: pd.DataFrame, path: Path, title: str = "") -> Path:
         )
         for i in np.flatnonzero(have):
             ax.text(i + 0.42, paper[i], f"{paper[i]:g}", color="#c44e52", va="center", fontsize=8)
+    inside = {"bar chart": "paper: bar\nchart only", "not in the paper": "beyond\nthe paper"}
     for i, note in enumerate(table["paper_note"]):
-        if not have[i] and "bar chart" in str(note):
+        text = next((t for key, t in inside.items() if key in str(note)), None)
+        if not have[i] and text:
             ax.text(
                 i,
                 0.5,
-                "paper: bar\nchart only",
+                text,
                 ha="center",
                 va="bottom",
                 fontsize=7,
