@@ -51,7 +51,10 @@ def test_the_five_studies_of_the_issue_are_shipped():
 def test_paper_fig6_is_the_papers_comparison():
     st = S.load("paper-fig6")
     assert st.kind == "search"
-    assert [c.name for c in st.controllers] == ["lqr", "lqr_sat", "clqr", "copr"]
+    names = [c.name for c in st.controllers]
+    assert names[:4] == ["lqr", "lqr_sat", "clqr", "copr"]  # Fig. 6's four, in its order
+    assert names[4:] == ["copr_hip"]  # issue 6's variant beyond the paper
+    assert all(c.paper is None for c in st.controllers[4:])  # no paper number to show
     assert st.search.resolution_Ns == 0.1
     assert dict(st.failure)["foot_m"] == (-0.1, 0.1)
     assert st.model.builder == "double_pendulum"
