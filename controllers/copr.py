@@ -61,7 +61,7 @@ class CoPRegulator:
         k_CMp: float = 400.0,
         k_CMd: float = 50.0,
         k_CoP: float = 100.0,
-        K_tau=(1e4, 1e4),
+        K_tau=None,
         x_CM_des_m: float = 0.0,
         foot_m=(-0.1, 0.1),
         cm_reading: str = "least_norm",
@@ -78,6 +78,8 @@ class CoPRegulator:
         for name, val in (("k_CMp", k_CMp), ("k_CMd", k_CMd), ("k_CoP", k_CoP)):
             if not np.isfinite(val) or val < 0:
                 raise ValueError(f"{name} = {val!r} is not allowed: it must be a finite gain >= 0")
+        if K_tau is None:  # Table I's 1e4 on every joint
+            K_tau = np.full(model.nq, 1e4)
         K_tau = np.asarray(K_tau, dtype=float)
         if K_tau.ndim == 1:
             if K_tau.size != model.nq:

@@ -136,6 +136,17 @@ def test_with_friction_it_recovers_where_copr_and_the_blind_variant_slip(dip, co
     assert np.max(np.abs(aware.f_tangent) / aware.f_normal) <= 1.0
 
 
+def test_three_links(dip):
+    """Table III's biped, upright (copr and the variant take any chain): the guard
+    rows and the CoP row make a square system there.  After a 10 N s push every joint
+    stays inside the guard's range and the biped comes back to rest."""
+    biped = lab.planar_biped()
+    tr = lab.simulate(biped, controllers.make("copr_hip", biped), lab.Impulse(10.0))
+    assert tr.recovered, tr.failure_detail
+    assert np.abs(tr.q[:, 1:]).max() < np.pi / 2 - 0.05
+    assert np.abs(tr.cop).max() <= 0.1 + 1e-3
+
+
 def test_parameters_are_copr_s_plus_its_own(dip):
     params = controllers.parameters("copr_hip")
     assert set(controllers.parameters("copr")) < set(params)
