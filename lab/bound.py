@@ -94,7 +94,7 @@ import numpy as np
 import pandas as pd
 
 from lab.failure import FailureCriteria
-from lab.params import check_positive
+from lab.params import check_foot, check_positive
 
 HIP_TORQUE_LIMIT_NM = 1000.0  # [N m] default limit on every joint above the ankle
 DEFAULT_HORIZON_S = 3.0  # [s] long enough to come back to rest: e^(-w T) ~ 3e-4 for w = 2.7/s
@@ -240,21 +240,33 @@ class BoundResult:
 # --------------------------------------------------------------------------------------
 # Polynomials and the pointwise physics (Eqs. 1, 3, 5)
 # --------------------------------------------------------------------------------------
-def _poly_eval(Q, V, C, h, s, xp=np):
-    """q, v, a on one interval at local times ``s`` (array) for knots ``Q, V`` (nf,) and
-    coefficients ``C`` (p-1, nf).  Works on numpy arrays; see :func:`_poly_points` for
-    the CasADi version."""
-    p = C.shape[0] + 1
-    s = np.asarray(s)[:, None]
-    q = Q[None, :] + h * V[None, :] * s
-    v = np.repeat(V[None, :], len(s), axis=0).astype(float)
-    a = np.zeros_like(q)
-    for j in range(2, p + 1):
-        cj = C[j - 2][None, :]
-        q = q + cj * s**j
-        v = v + j * cj * s ** (j - 1) / h
-        a = a + j * (j - 1) * cj * s ** (j - 2) / h**2
+def _poly(Q0, V0, C, h, s):
+    """q, v, a of the interval polynomial ``q(s) = Q0 + h V0 s + sum_{j=2..p} C_j s^j``
+    at local time ``s`` in [0, 1] (``t = t_k + s h``; ``C`` lists ``C_2 .. C_p``), with
+    ``v = q' / h`` and ``a = q'' / h^2``.  Elementwise: numpy arrays or CasADi
+    expressions of broadcastable shapes alike; the one place this polynomial is written."""
+    p = len(C) + 1
+    q = Q0 + h * V0 * s + sum(C[j - 2] * s**j for j in range(2, p + 1))
+    v = V0 + sum(j * C[j - 2] * s ** (j - 1) for j in range(2, p + 1)) / h
+    a = sum(j * (j - 1) * C[j - 2] * s ** (j - 2) for j in range(2, p + 1)) / h**2
     return q, v, a
+
+
+def _poly_eval(Q, V, C, h, s):
+    """q, v, a (len(s), nf) on one interval at local times ``s`` (array) for knots
+    ``Q, V`` (nf,) and coefficients ``C`` (p-1, nf), numpy: :func:`_poly`."""
+    s = np.asarray(s, dtype=float)[:, None]
+    return _poly(Q[None, :], V[None, :], [c[None, :] for c in C], h, s)
+
+
+def _hermite(Q, V, h, degree):
+    """Coefficients (N, degree - 1, nf) of the cubic Hermite interpolant of knots
+    ``Q, V`` (nf, N + 1), the higher ones zero: a smooth initial guess on the grid."""
+    dq = Q[:, 1:] - Q[:, :-1]
+    C = np.zeros((dq.shape[1], degree - 1, dq.shape[0]))
+    C[:, 0, :] = (3 * dq - h * (2 * V[:, :-1] + V[:, 1:])).T
+    C[:, 1, :] = (-2 * dq + h * (V[:, :-1] + V[:, 1:])).T
+    return C
 
 
 def _evaluate_polynomials(knots, d: Discretization, t):
@@ -417,9 +429,7 @@ def recoverability_bound(
     """
     t0 = time.perf_counter()
     criteria = criteria or FailureCriteria()
-    lo_f, hi_f = (float(x) for x in foot)
-    if not (math.isfinite(lo_f) and math.isfinite(hi_f) and lo_f < 0.0 < hi_f):
-        raise ValueError(f"foot = {foot!r} is not allowed: it must be (lo, hi), lo < 0 < hi")
+    lo_f, hi_f = check_foot("foot", foot)
     if friction is None:  # one rule with the simulator: the criteria's cone, if any
         friction = criteria.friction
     if friction is not None:
@@ -515,8 +525,7 @@ class _Problem:
         self.w = ca.vertcat(self.P, ca.vec(Qk), ca.vec(Vk), *[ca.vec(c) for c in self.Ck])
         self.Q0, self.V0 = Qk[:, :N], Vk[:, :N]
         # continuity of (q, v) at the knots, rest before the push, rest at T
-        q_end = self.Q0 + h * self.V0 + sum(self.Ck)
-        v_end = self.V0 + sum(j * self.Ck[j - 2] for j in range(2, p + 1)) / h
+        q_end, v_end, _ = _poly(self.Q0, self.V0, self.Ck, h, 1.0)
         self.g_eq = ca.vertcat(
             ca.vec(Qk[:, 1:] - q_end),
             ca.vec((Vk[:, 1:] - v_end) * h),  # scaled to radians, like the q rows
@@ -540,14 +549,12 @@ class _Problem:
 
     def _at(self, k, s):
         """(q, v, a) (nq, len(k)) of the polynomials of intervals ``k`` at ``s``."""
-        h, p = self.d.h_s, self.d.degree
+        h = self.d.h_s
         k = [int(x) for x in k]
         s = ca.repmat(ca.DM(np.asarray(s, dtype=float)).T, self.nf, 1)
         Q0, V0 = self.Q0[:, k], self.V0[:, k]
         C = [c[:, k] for c in self.Ck]
-        q = Q0 + h * V0 * s + sum(C[j - 2] * s**j for j in range(2, p + 1))
-        v = V0 + sum(j * C[j - 2] * s ** (j - 1) for j in range(2, p + 1)) / h
-        a = sum(j * (j - 1) * C[j - 2] * s ** (j - 2) for j in range(2, p + 1)) / h**2
+        q, v, a = _poly(Q0, V0, C, h, s)
         Sd = ca.DM(self.S)
         return ca.mtimes(Sd, q), ca.mtimes(Sd, v), ca.mtimes(Sd, a)
 
@@ -659,8 +666,9 @@ def _unpack(wv, nf, N_int, p, start=1):
 
 
 def _pack(P, Q, V, C):
-    """Inverse of :func:`_unpack` (column-major ``vec`` of CasADi)."""
-    parts = [np.array([P]), Q.T.ravel(), V.T.ravel()]
+    """Inverse of :func:`_unpack` (column-major ``vec`` of CasADi); ``P = None`` leaves
+    out the impulse (the recovery planner's variables)."""
+    parts = ([] if P is None else [np.array([P])]) + [Q.T.ravel(), V.T.ravel()]
     parts += [C[:, j, :].ravel() for j in range(C.shape[1])]
     return np.concatenate(parts)
 
@@ -671,12 +679,7 @@ def _hermite_from_samples(t, q, v, d: Discretization, free):
     tk = d.knots_s
     Q = np.stack([np.interp(tk, t, q[:, i]) for i in free])
     V = np.stack([np.interp(tk, t, v[:, i]) for i in free])
-    h = d.h_s
-    dq = Q[:, 1:] - Q[:, :-1]
-    C = np.zeros((d.intervals, d.degree - 1, len(free)))
-    C[:, 0, :] = (3 * dq - h * (2 * V[:, :-1] + V[:, 1:])).T
-    C[:, 1, :] = (-2 * dq + h * (V[:, :-1] + V[:, 1:])).T
-    return Q, V, C
+    return Q, V, _hermite(Q, V, d.h_s, d.degree)
 
 
 def _initial_guess(model, d, free, warm_start, impulse_Ns, v_unit):

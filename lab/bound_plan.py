@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from lab.bound import _path_function, _physics_function, _poly_eval, _unpack
+from lab.bound import _hermite, _pack, _path_function, _physics_function, _poly, _poly_eval, _unpack
 from lab.failure import FailureCriteria
 from lab.params import check_positive
 
@@ -128,8 +128,7 @@ class RecoveryPlanner:
         Ck = [ca.MX.sym(f"C{j}", n, N) for j in range(2, p + 1)]
         w = ca.vertcat(ca.vec(Qk), ca.vec(Vk), *[ca.vec(c) for c in Ck])
         Q0, V0 = Qk[:, :N], Vk[:, :N]
-        q_end = Q0 + h * V0 + sum(Ck)
-        v_end = V0 + sum(j * Ck[j - 2] for j in range(2, p + 1)) / h
+        q_end, v_end, _ = _poly(Q0, V0, Ck, h, 1.0)
         g_eq = ca.vertcat(
             ca.vec(Qk[:, 1:] - q_end),
             ca.vec((Vk[:, 1:] - v_end) * h),
@@ -142,9 +141,7 @@ class RecoveryPlanner:
         scale = ca.DM([mg * max(-lo, hi)] + [lim] * (n - 1))
         g_path, effort = [], 0
         for s, wt in zip(nodes, weights):
-            q = Q0 + h * V0 * s + sum(Ck[j - 2] * s**j for j in range(2, p + 1))
-            v = V0 + sum(j * Ck[j - 2] * s ** (j - 1) for j in range(2, p + 1)) / h
-            a = sum(j * (j - 1) * Ck[j - 2] * s ** (j - 2) for j in range(2, p + 1)) / h**2
+            q, v, a = _poly(Q0, V0, Ck, h, s)
             g_path.append(ca.vec(path_fn.map(N)(q, v, a)))
             tau = phys(q, v, a)[0]
             effort = effort + wt * h * ca.sumsqr(tau / ca.repmat(scale, 1, N))
@@ -180,12 +177,7 @@ class RecoveryPlanner:
             V = np.outer(x0[n:], r)
         Q[:, 0], V[:, 0] = x0[:n], x0[n:]
         Q[:, -1], V[:, -1] = 0.0, 0.0
-        dq = Q[:, 1:] - Q[:, :-1]
-        C = np.zeros((N, p - 1, n))
-        C[:, 0, :] = (3 * dq - h * (2 * V[:, :-1] + V[:, 1:])).T
-        C[:, 1, :] = (-2 * dq + h * (V[:, :-1] + V[:, 1:])).T
-        parts = [Q.T.ravel(), V.T.ravel()] + [C[:, j, :].ravel() for j in range(p - 1)]
-        return np.concatenate(parts)
+        return _pack(None, Q, V, _hermite(Q, V, h, p))
 
     def plan(
         self, t0: float, x0, previous: RecoveryPlan | None = None, horizon_s: float | None = None
