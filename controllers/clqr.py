@@ -100,6 +100,7 @@ from controllers.base import Command
 from controllers.lqr import lqr_weights
 from controllers.registry import make, register
 from controllers.saturation import AnkleSaturation
+from lab.params import check_foot
 
 BACKENDS = ("osqp", "cvxpy-osqp", "cvxpy-clarabel")
 COP_CLAMPS = ("exact", "none")
@@ -380,11 +381,7 @@ class ConstrainedLQR:
             raise ValueError(
                 f"cop_clamp = {cop_clamp!r} is not allowed: choose one of {COP_CLAMPS}"
             )
-        lo, hi = (float(f) for f in foot_m)
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo < 0.0 < hi):
-            raise ValueError(
-                f"foot_m = {foot_m!r} is not allowed: it must be (lo, hi) with lo < 0 < hi [m]"
-            )
+        lo, hi = check_foot("foot_m", foot_m)
         eps_v = _number("eps", eps, "a number in (0, 1e-3]")
         if not (math.isfinite(eps_v) and 0.0 < eps_v <= 1e-3):
             raise ValueError(f"eps = {eps!r} is not allowed: it must lie in (0, 1e-3]")

@@ -37,6 +37,7 @@ import numpy as np
 from controllers.base import Law, split_state
 from controllers.lqr import lqr_gain
 from controllers.registry import register
+from lab.params import check_foot
 
 CM_READINGS = ("least_norm", "printed")
 COP_STAR_READINGS = ("keep_sign", "raw", "current_normal")
@@ -87,11 +88,7 @@ class CoPRegulator:
                     f"K_tau = {K_tau.tolist()!r} is not allowed: it needs {model.nq} diagonal gains"
                 )
             K_tau = np.diag(K_tau)
-        lo, hi = (float(f) for f in foot_m)
-        if not lo < 0.0 < hi:
-            raise ValueError(
-                f"foot_m = {foot_m!r} is not allowed: it must be (lo, hi), lo < 0 < hi"
-            )
+        lo, hi = check_foot("foot_m", foot_m)
         self.model = model
         self.nz = model.nq
         self.K = lqr_gain(model, Q, R)

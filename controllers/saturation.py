@@ -14,17 +14,14 @@ import numpy as np
 
 from controllers.base import Command, Law, split_state
 from controllers.registry import make, register
+from lab.params import check_foot
 
 
 class AnkleSaturation:
     """Wraps ``inner`` (continuous or sampled) and clamps ``tau[0]`` into the foot."""
 
     def __init__(self, inner, foot_m=(-0.1, 0.1)):
-        lo, hi = (float(f) for f in foot_m)
-        if not lo < 0.0 < hi:
-            raise ValueError(
-                f"foot_m = {foot_m!r} is not allowed: it must be (lo, hi), lo < 0 < hi"
-            )
+        lo, hi = check_foot("foot_m", foot_m)
         self.inner = inner
         self.model = inner.model
         self.foot_m = (lo, hi)

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from lab.params import check_positive
+from lab.params import check_foot, check_positive
 
 FAILURES = ("cop", "lift", "fall", "slip")
 
@@ -45,13 +45,7 @@ class FailureCriteria:
     friction: float | None = None
 
     def __post_init__(self) -> None:
-        lo, hi = (float(f) for f in self.foot_m)
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo < 0.0 < hi):
-            raise ValueError(
-                f"foot_m = {self.foot_m!r} is not allowed: it must be (lo, hi) with "
-                "lo < 0 < hi (the ankle sits over the foot)"
-            )
-        object.__setattr__(self, "foot_m", (lo, hi))
+        object.__setattr__(self, "foot_m", check_foot("foot_m", self.foot_m))
         if not self.cop_tol_m >= 0:
             raise ValueError(f"cop_tol_m = {self.cop_tol_m!r} is not allowed: it must be >= 0 m")
         check_positive("max_joint_rad", self.max_joint_rad)

@@ -20,6 +20,18 @@ def check_positive(name: str, value: float) -> float:
     return v
 
 
+def check_foot(name: str, value) -> tuple[float, float]:
+    """``value`` as a ``(lo, hi)`` pair of floats with ``lo < 0 < hi`` (an interval about
+    the ankle: the foot, in metres), or raise ``ValueError`` naming the parameter."""
+    lo, hi = (float(f) for f in value)
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < 0.0 < hi):
+        raise ValueError(
+            f"{name} = {value!r} is not allowed: it must be (lo, hi) with lo < 0 < hi [m] "
+            "(the ankle sits over the foot)"
+        )
+    return lo, hi
+
+
 def check_range(name: str, value: float, lo: float, hi: float) -> float:
     v = float(value)
     if not math.isfinite(v) or not lo <= v <= hi:
