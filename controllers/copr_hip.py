@@ -53,6 +53,7 @@ from controllers.copr import CoPRegulator
 from controllers.registry import register
 from lab.bound import HIP_TORQUE_LIMIT_NM
 from lab.failure import FailureCriteria
+from lab.params import check_positive
 
 
 def _nearest(tau, G, h):
@@ -82,16 +83,11 @@ class CoPRHipStrategy(CoPRegulator):
         for name, val in (("k_guard", k_guard), ("joint_margin_rad", joint_margin_rad)):
             if not np.isfinite(val) or val < 0:
                 raise ValueError(f"{name} = {val!r} is not allowed: it must be finite and >= 0")
-        for name, val in (("brake_radps2", brake_radps2), ("torque_limit_Nm", torque_limit_Nm)):
-            if not np.isfinite(val) or val <= 0:
-                raise ValueError(f"{name} = {val!r} is not allowed: it must be finite and > 0")
         if not 0 < max_joint_rad - joint_margin_rad <= np.pi:
             raise ValueError(
                 f"max_joint_rad = {max_joint_rad!r} with joint_margin_rad = "
                 f"{joint_margin_rad!r} is not allowed: their difference must lie in (0, pi]"
             )
-        if friction is not None and not (np.isfinite(friction) and friction > 0):
-            raise ValueError(f"friction = {friction!r} is not allowed: it must be None or > 0")
         if not 0 <= friction_margin < 1:
             raise ValueError(
                 f"friction_margin = {friction_margin!r} is not allowed: it must lie in [0, 1)"
@@ -100,9 +96,11 @@ class CoPRHipStrategy(CoPRegulator):
             raise ValueError(f"copr_hip needs a joint above the ankle; model.nq = {model.nq}")
         self.keep_cm_accel = bool(keep_cm_accel)
         self.k_guard = float(k_guard)
-        self.brake_radps2 = float(brake_radps2)
+        self.brake_radps2 = check_positive("brake_radps2", brake_radps2)
         self.theta_rad = float(max_joint_rad - joint_margin_rad)
-        self.torque_limit_Nm = float(torque_limit_Nm)
+        self.torque_limit_Nm = check_positive("torque_limit_Nm", torque_limit_Nm)
+        if friction is not None and not (np.isfinite(friction) and friction > 0):
+            raise ValueError(f"friction = {friction!r} is not allowed: it must be None or > 0")
         self.friction = None if friction is None else float(friction)
         self.friction_margin = float(friction_margin)
 
@@ -114,15 +112,12 @@ class CoPRHipStrategy(CoPRegulator):
         v_down = -ca.sqrt(2.0 * b * ca.fmax(th + q, 0.0))  # ... and towards -theta
         return ca.fmin(ca.fmax(a, b + k * (v_down - v)), -b + k * (v_up - v))
 
-    def _within_friction(self, tau, edge, at_edge, N, Minv, q, v, F0, F1):
+    def _within_friction(self, tau, edge, at_edge, T0, T1, F0, F1):
         """Step 3 (only with ``friction``): where ``|f_t| > mu F``, with ``mu =
         friction (1 - friction_margin)``, the nearest torque with the CoP at ``CoP^d``
         and ``f_t = +-mu F`` instead.  Both forces are affine in the torque: ``F = F0 +
         F1 tau`` (Eq. 5's denominator) and ``f_t = m x_CM'' = T0 + T1 tau``."""
-        m, mu = self.model.total_mass_kg, self.friction * (1.0 - self.friction_margin)
-        _, _, Jx, _, dJx_v, _ = self.model.fn.com(q, v)
-        T1 = m * ca.mtimes(Jx, Minv)
-        T0 = m * dJx_v - ca.mtimes(T1, N)
+        mu = self.friction * (1.0 - self.friction_margin)
         f_t, f_n = T0 + ca.mtimes(T1, tau), F0 + ca.mtimes(F1, tau)
         side = ca.sign(f_t)
         G = ca.vertcat(edge, T1 - side * mu * F1)
@@ -137,10 +132,10 @@ class CoPRHipStrategy(CoPRegulator):
         at_edge = cop_d * B
         N = fn.N(q, v)
         Minv = ca.inv(fn.M(q))
+        _, _, Jx, _, dJx_v, _ = fn.com(q, v)
+        JxMinv = ca.mtimes(Jx, Minv)  # x_CM'' = JxMinv (tau - N) + dJx_v
         tau = tau_d
         if self.keep_cm_accel:
-            _, _, Jx, _, _, _ = fn.com(q, v)
-            JxMinv = ca.mtimes(Jx, Minv)
             G = ca.vertcat(edge, JxMinv)
             tau = _nearest(tau, G, ca.vertcat(at_edge, ca.mtimes(JxMinv, tau_d)))
         if self.k_guard > 0:
@@ -149,8 +144,10 @@ class CoPRHipStrategy(CoPRegulator):
             G = ca.vertcat(edge, upper)
             tau = _nearest(tau, G, ca.vertcat(at_edge, a + ca.mtimes(upper, N)))
         if self.friction is not None:
-            tau = self._within_friction(tau, edge, at_edge, N, Minv, q, v, B, C)
+            m = self.model.total_mass_kg
+            T0 = m * (dJx_v - ca.mtimes(JxMinv, N))
+            tau = self._within_friction(tau, edge, at_edge, T0, m * JxMinv, B, C)
         lim = self.torque_limit_Nm
-        above = ca.fmin(ca.fmax(tau[1:], -lim), lim)
-        ankle = (at_edge - ca.mtimes(edge[1:], above)) / edge[0]
-        return ca.vertcat(ankle, above)
+        above = ca.vertcat(0, ca.fmin(ca.fmax(tau[1:], -lim), lim))
+        ankle, _ = fn.ankle_range(q, v, above, cop_d, cop_d)  # Eq. (5) solved for tau_0
+        return ca.vertcat(ankle, above[1:])
