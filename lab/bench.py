@@ -58,7 +58,7 @@ def bench_simulator(repeats: int = 7, t_final: float = 5.0, dt: float = 1e-4) ->
     lines = [f"closed-loop simulation, double pendulum, {t_final} s at dt = {dt} s, RK4"]
     # copr_hip beside copr: the cost of its allocation; its Python loop would only
     # repeat copr's comparison
-    for name in ("lqr", "copr", "copr_hip"):
+    for name, with_loop in (("lqr", True), ("copr", True), ("copr_hip", False)):
         ctrl = controllers.make(name, model)
         simulate(model, ctrl, Impulse(10.0), t_final=t_final, dt=dt)  # compile once
         lines.append(
@@ -70,7 +70,7 @@ def bench_simulator(repeats: int = 7, t_final: float = 5.0, dt: float = 1e-4) ->
                 ),
             )
         )
-        if name == "copr_hip":
+        if not with_loop:
             continue
         lines.append(
             summary(

@@ -46,21 +46,14 @@ MANIFEST_PACKAGES = (
 
 def git_state(root: Path = ROOT) -> dict:
     """``{"commit": sha or None, "dirty": [changed paths]}`` of the lab's repository."""
+
+    def git(*args) -> str:
+        cmd = ["git", "-C", str(root), *args]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=10, check=True).stdout
+
     try:
-        sha = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=True,
-        ).stdout.strip()
-        status = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=True,
-        ).stdout.splitlines()
+        sha = git("rev-parse", "HEAD").strip()
+        status = git("status", "--porcelain").splitlines()
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": []}
     return {"commit": sha, "dirty": [line[3:] for line in status]}

@@ -180,14 +180,17 @@ def test_sigkill_mid_run_then_resume(tmp_path):
     stamps = dict(con.execute("SELECT key, finished_at FROM cases"))
     con.close()
 
-    resumed = subprocess.run(
-        _cli("run", str(p), "--out", str(out), "--jobs", "1", "--quiet"),
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    def run_to_end(folder):
+        return subprocess.run(
+            _cli("run", str(p), "--out", str(folder), "--jobs", "1", "--quiet"),
+            cwd=ROOT,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+
+    resumed = run_to_end(out)
     assert resumed.returncode == 0, resumed.stderr
     assert f"{total - done_before} cases computed, {done_before} from the store" in resumed.stdout
     con = sqlite3.connect(db)
@@ -197,14 +200,7 @@ def test_sigkill_mid_run_then_resume(tmp_path):
     assert all(after[k] == v for k, v in stamps.items())  # not one finished case redone
 
     fresh = tmp_path / "fresh"
-    straight = subprocess.run(
-        _cli("run", str(p), "--out", str(fresh), "--jobs", "1", "--quiet"),
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    straight = run_to_end(fresh)
     assert straight.returncode == 0, straight.stderr
     assert without_case_key(out / "killme" / "table.csv") == without_case_key(
         fresh / "killme" / "table.csv"
