@@ -49,6 +49,8 @@ def test_is_copr_while_the_cop_stays_inside_the_foot(dip, copr, hip):
     a = lab.simulate(dip, copr, lab.Impulse(2.0), t_final=2.0)
     b = lab.simulate(dip, hip, lab.Impulse(2.0), t_final=2.0)
     assert np.abs(a.info["cop_star_m"]).max() < 0.099  # the precondition
+    # round-off only: the identity projections change tau_d by ~1e-13 relative per step;
+    # over 2e4 stable steps that stays far below 1e-9 rad, and 1e-6 N m of ~100 N m
     np.testing.assert_allclose(b.q, a.q, atol=1e-9)
     np.testing.assert_allclose(b.tau, a.tau, atol=1e-6)
 
@@ -66,13 +68,16 @@ def test_at_the_edge_the_cop_is_on_the_edge_and_the_cm_acceleration_is_kept(dip,
     assert t0["cop_star"][0] > 0.1  # CoP* beyond the toe: copr clamps here
     q, v = x[:2], x[2:]
     cop = float(dip.fn.cop(q, v, t["tau_d"]))
-    assert cop == pytest.approx(0.1, abs=1e-9)
+    assert cop == pytest.approx(0.1, abs=1e-9)  # a 2x2 linear solve: round-off only
     wanted = cm_acceleration(dip, q, v, t0["tau_d"])
+    # the central difference: O(h^2) ~ 1e-12 truncation, eps |dx_CM| / h ~ 1e-10 m/s^2
+    # round-off; 1e-5 relative leaves room for the forward dynamics' own solve
     assert cm_acceleration(dip, q, v, t["tau_d"]) == pytest.approx(wanted, rel=1e-5, abs=1e-6)
     # copr's own torque, once its CoP reaches the edge with the ankle alone, does not
     lost = t0["tau_d"].copy()
     lo, hi = (float(b) for b in dip.fn.ankle_range(q, v, lost, -0.1, 0.1))
     lost[0] = min(max(lost[0], lo), hi)
+    # 10 %: far above the difference error, so "lost" is a real loss, not round-off
     assert abs(cm_acceleration(dip, q, v, lost) - wanted) > 0.1 * abs(wanted)
 
 
@@ -88,8 +93,10 @@ def test_guard_stops_a_joint_short_of_its_range(hip):
 
     for v0 in (1.0, 5.0, np.sqrt(2 * b * th)):  # the last one is exactly on the bound
         sol = solve_ivp(rhs, (0, 3.0), [0.0, v0], max_step=1e-3, rtol=1e-8, atol=1e-10)
+        # analytically it parks brake / (2 k_guard^2) = 4e-3 rad short of theta; 1e-3
+        # beyond theta allows for the integrator at rtol 1e-8 and then some
         assert sol.y[0].max() < th + 1e-3, v0
-        assert abs(sol.y[1, -1]) < 1e-2  # parked
+        assert abs(sol.y[1, -1]) < 1e-2  # parked: the rate decays as e^(-k t), k = 50/s
 
 
 def test_recovers_above_the_papers_23Ns_where_copr_falls(dip, copr, hip):
@@ -100,8 +107,9 @@ def test_recovers_above_the_papers_23Ns_where_copr_falls(dip, copr, hip):
     b = lab.simulate(dip, hip, push)
     assert a.failure == "fall"
     assert b.recovered, b.failure_detail
+    # parked at theta = pi/2 - 0.05; 0.04 rad of room for the closed loop's torque lag
     assert np.abs(b.q[:, 1]).max() < np.pi / 2 - 0.01
-    assert np.abs(b.cop).max() <= 0.1 + 1e-3
+    assert np.abs(b.cop).max() <= 0.1 + 1e-3  # the failure rule's 1 mm (lab.failure)
     assert np.abs(b.tau[:, 1]).max() < hip.torque_limit_Nm
 
 
@@ -118,7 +126,7 @@ def test_with_friction_the_reference_stays_in_the_cone(dip):
         found.append((abs(f_x) / f_z, float(dip.fn.cop(q, v, tau))))
     (blind, _), (aware, cop) = found
     assert blind > 0.95  # the precondition: the blind allocation leaves the cone
-    assert aware == pytest.approx(0.95, rel=1e-9)
+    assert aware == pytest.approx(0.95, rel=1e-9)  # linear solves: round-off only
     assert cop == pytest.approx(0.1, abs=1e-9)
 
 
@@ -143,8 +151,8 @@ def test_three_links(dip):
     biped = lab.planar_biped()
     tr = lab.simulate(biped, controllers.make("copr_hip", biped), lab.Impulse(10.0))
     assert tr.recovered, tr.failure_detail
-    assert np.abs(tr.q[:, 1:]).max() < np.pi / 2 - 0.05
-    assert np.abs(tr.cop).max() <= 0.1 + 1e-3
+    assert np.abs(tr.q[:, 1:]).max() < np.pi / 2 - 0.05  # theta itself: no overshoot
+    assert np.abs(tr.cop).max() <= 0.1 + 1e-3  # the failure rule's 1 mm (lab.failure)
 
 
 def test_parameters_are_copr_s_plus_its_own(dip):
