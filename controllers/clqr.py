@@ -100,7 +100,7 @@ from controllers.base import Command
 from controllers.lqr import lqr_weights
 from controllers.registry import make, register
 from controllers.saturation import AnkleSaturation
-from lab.params import check_foot
+from lab.core.params import check_foot
 
 BACKENDS = ("osqp", "cvxpy-osqp", "cvxpy-clarabel")
 COP_CLAMPS = ("exact", "none")

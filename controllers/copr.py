@@ -37,7 +37,7 @@ import numpy as np
 from controllers.base import Law, split_state
 from controllers.lqr import lqr_gain
 from controllers.registry import register
-from lab.params import check_foot
+from lab.core.params import check_foot
 
 CM_READINGS = ("least_norm", "printed")
 COP_STAR_READINGS = ("keep_sign", "raw", "current_normal")

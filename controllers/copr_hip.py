@@ -6,7 +6,7 @@ foot were unbounded and then clamps only the CoP (Eq. 5 at ``tau_d``, clamped in
 foot: ``CoP^d``).  Once the CoP sits at the toe, the CM deceleration that ``tau_d``
 asked for is lost, and nothing keeps the hip short of its range: at 23.7 N s copr
 folds past pi/2 (the README's Fig. 6 table).  The recoverability bound
-(:mod:`lab.bound`) shows what is possible instead: the hip swings to its limit, parks
+(:mod:`lab.analysis.bound`) shows what is possible instead: the hip swings to its limit, parks
 there while the ankle holds the CoP at the toe, and unfolds once the CM is back.
 This variant keeps every term of Eqs. (2)-(10) and changes only the torque handed to
 Eqs. (9)-(10) (:meth:`CoPRegulator.allocate`), in up to four steps, each the least-norm
@@ -51,9 +51,8 @@ import numpy as np
 
 from controllers.copr import CoPRegulator
 from controllers.registry import register
-from lab.bound import HIP_TORQUE_LIMIT_NM
-from lab.failure import FailureCriteria
-from lab.params import check_positive
+from lab.core.failure import FailureCriteria
+from lab.core.params import HIP_TORQUE_LIMIT_NM, check_positive
 
 
 def _nearest(tau, G, h):

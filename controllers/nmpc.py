@@ -1,12 +1,12 @@
 """Shrinking-horizon nonlinear recovery: the bound's NLP as a controller (beyond the paper).
 
 The paper's controllers react through fixed laws; the recoverability bound
-(:mod:`lab.bound`) shows how much more a torque history planned through the full
+(:mod:`lab.analysis.bound`) shows how much more a torque history planned through the full
 nonlinear dynamics can recover.  This controller plans such a history online:
 
 * at rest it is ``lqr_sat`` (Eq. 2 with the ankle clamped by Eq. 5);
 * once the state leaves rest (any angle or rate above ``trigger``) at time t0 it
-  solves :class:`lab.bound_plan.RecoveryPlanner`'s NLP from the measured state: least
+  solves :class:`lab.trajopt.planner.RecoveryPlanner`'s NLP from the measured state: least
   effort back to upright rest at t0 + ``horizon_s``, with margins on the foot, the
   normal force and the joint ranges;
 * every ``replan_s`` it solves again from the measured state to the same end time
@@ -30,7 +30,8 @@ import numpy as np
 from controllers.base import Command
 from controllers.lqr import lqr_gain
 from controllers.registry import register
-from lab.bound_plan import RecoveryPlanner, plan_torque, tracking_function
+from lab.core.params import HIP_TORQUE_LIMIT_NM
+from lab.trajopt.planner import RecoveryPlanner, plan_torque, tracking_function
 
 
 @register("nmpc")
@@ -52,7 +53,7 @@ class RecoveryNMPC:
         clamp_margin_m: float = 1e-3,
         normal_margin: float = 0.15,
         joint_margin_rad: float = 0.05,
-        torque_limit_Nm: float = 1000.0,
+        torque_limit_Nm: float = HIP_TORQUE_LIMIT_NM,
         omega_rps: float = 10.0,
         trigger: float = 1e-3,
         Q=None,

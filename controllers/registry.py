@@ -10,6 +10,8 @@ from __future__ import annotations
 import inspect
 from collections.abc import Callable
 
+from lab.core.models import MODEL_PARAMS, make_model
+
 _REGISTRY: dict[str, Callable] = {}
 _DEFAULT_MODEL: dict[str, str] = {}
 
@@ -21,6 +23,12 @@ def register(name: str, *, default_model: str = "double_pendulum"):
     ``"planar_biped"``) the controller is meant for; registry-wide tests and the
     CLI build that model for it.
     """
+
+    if default_model not in MODEL_PARAMS:
+        raise ValueError(
+            f"default_model = {default_model!r} is not allowed: choose one of "
+            f"{', '.join(MODEL_PARAMS)}"
+        )
 
     def deco(factory):
         if name in _REGISTRY and _REGISTRY[name] is not factory:
@@ -35,9 +43,7 @@ def register(name: str, *, default_model: str = "double_pendulum"):
 def default_model(name: str):
     """A fresh instance of the model ``name`` is meant for."""
     _factory(name)
-    import lab
-
-    return getattr(lab, _DEFAULT_MODEL[name])()
+    return make_model(_DEFAULT_MODEL[name])
 
 
 def available() -> list[str]:

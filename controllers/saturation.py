@@ -14,7 +14,7 @@ import numpy as np
 
 from controllers.base import Command, Law, split_state
 from controllers.registry import make, register
-from lab.params import check_foot
+from lab.core.params import check_foot
 
 
 class AnkleSaturation:

@@ -62,9 +62,9 @@ import numpy as np
 from controllers.base import Law, split_state
 from controllers.copr import CoPRegulator
 from controllers.registry import register
-from lab.disturbances import Impulse, Push
-from lab.models import build_model
-from lab.params import ChainParams, Link
+from lab.core.disturbances import Impulse, Push
+from lab.core.models import build_model
+from lab.core.params import ChainParams, Link
 
 MODEL_INERTIAS = ("fitted", "torso", "rod")
 LEG_FACTOR = 0.95  # Section V: L1m = 0.95 (L1r + L2r), so the robot's knee stays bent
@@ -272,7 +272,7 @@ class ModelTracking:
         III, ahead of the model's, whose CoP the regulator holds inside the foot):
         measure that excursion (studies.model_tracking.metrics), do not count it as a
         fall."""
-        from lab.failure import FailureCriteria
+        from lab.core.failure import FailureCriteria
 
         base = FailureCriteria()
         return {

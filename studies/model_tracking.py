@@ -28,11 +28,11 @@ import pandas as pd
 
 import controllers
 from controllers.tracking import OBSERVE_FOOT_M, bent_knee_posture
-from lab.disturbances import Impulse, Push
-from lab.failure import FailureCriteria
-from lab.models import build_model, planar_biped
-from lab.params import TABLE_III, ChainParams, Link
-from lab.simulate import simulate
+from lab.core.disturbances import Impulse, Push
+from lab.core.failure import FailureCriteria
+from lab.core.models import build_model, planar_biped
+from lab.core.params import TABLE_III, ChainParams, Link
+from lab.sim.simulate import simulate
 
 FOOT_M = (-0.1, 0.1)  # [m] the paper's CoP interval (Section III), also the robot's
 T_FINAL_S = 5.0  # [s] the lab's standard trial; the CM is within 0.1 mm by then

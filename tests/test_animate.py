@@ -1,4 +1,4 @@
-"""lab.animate: stick figures, the foot, the CoP dot that turns red on an edge.
+"""lab.reports.animate: stick figures, the foot, the CoP dot that turns red on an edge.
 
 Oracles: hand-computed joint positions of a double pendulum, and the pixels of the
 written GIF (red appears exactly in the frames whose CoP is on an edge).
@@ -13,7 +13,8 @@ from PIL import Image
 
 import controllers
 import lab
-from lab import animate as A
+from lab.cli import animate as cli_animate
+from lab.reports import animate as A
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +99,7 @@ def test_fig7_is_skipped_with_a_message_without_clqr(monkeypatch, capsys, tmp_pa
 def test_cli_parses():
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="command")
-    A.add_cli(sub)
+    cli_animate.add_cli(sub)
     args = parser.parse_args(["animate", "fig15", "--fps", "10", "--t-end", "1"])
     assert (args.target, args.fps, args.t_end) == ("fig15", 10.0, 1.0)
-    assert args.func is A._cli
+    assert args.func is cli_animate._cli

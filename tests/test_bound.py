@@ -1,4 +1,4 @@
-"""Tests of the recoverability bound (lab.bound).
+"""Tests of the recoverability bound (lab.analysis.bound).
 
 Oracles: closed forms (LIP ``m w d``, the rigid pendulum's linearized and exact
 bounds, checked here against a scipy shooting of the same ODE), the simulator (open-
@@ -22,10 +22,11 @@ from scipy.integrate import solve_ivp
 
 import controllers
 import lab
-from lab.bound import TorqueReplay, add_cli, recoverability_bound
-from lab.bound_analytic import RigidPendulum, lip_capture_impulse
+from lab.analysis.bound import TorqueReplay, recoverability_bound
+from lab.analysis.references import RigidPendulum, lip_capture_impulse
+from lab.cli.bound import add_cli
 
-G = 9.81  # [m/s^2], as lab.params
+G = 9.81  # [m/s^2], as lab.core.params
 FOOT_D = 0.1  # [m] the paper's half foot
 
 
@@ -65,9 +66,9 @@ def test_result_is_frozen_and_complete(base):
 
 
 def test_starts_with_the_simulators_impulse_and_ends_at_rest(fig4, base):
-    """The state just after the push is the simulator's jump v+ = M^-1 J^T p (lab.rollout),
-    computed here by lab.rollout itself; the end is upright rest."""
-    from lab import rollout
+    """The state just after the push is the simulator's jump v+ = M^-1 J^T p (lab.sim.rollout),
+    computed here by lab.sim.rollout itself; the end is upright rest."""
+    from lab.sim import rollout
 
     _, jump, _ = rollout.plant(fig4, 1e-4, 1)
     W = np.array([[0.0], [1.0]])  # one channel on the top link
@@ -82,7 +83,7 @@ def test_starts_with_the_simulators_impulse_and_ends_at_rest(fig4, base):
 
 def test_refining_the_grid_moves_the_bound_less_than_one_percent(fig4, base):
     """120 -> 240 (the default) intervals.  The full table (module docstring of
-    lab.bound) converges from below, about h^0.7; this doubling moves it by ~0.3 %."""
+    lab.analysis.bound) converges from below, about h^0.7; this doubling moves it by ~0.3 %."""
     half = recoverability_bound(fig4, intervals=120, warm_start=base)
     assert half.success, half.status
     change = abs(base.impulse_Ns - half.impulse_Ns) / base.impulse_Ns
@@ -124,7 +125,7 @@ def test_dense_check_finds_what_a_coarse_grid_hides(fig4):
 # analytic references
 # --------------------------------------------------------------------------------------
 def _shooting_bound(I, m, l, lever, d, g=G):
-    """Independent of lab.bound_analytic: integrate the rigid pendulum with the CoP on the
+    """Independent of lab.analysis.references: integrate the rigid pendulum with the CoP on the
     front edge (Eq. 5 with F = m (g + z'')) and bisect on the initial rate for the
     largest one that stops before q* = asin(d / l)."""
     qs = math.asin(d / l)
@@ -151,7 +152,7 @@ def _shooting_bound(I, m, l, lever, d, g=G):
 
 
 def test_closed_forms_match_shooting_and_the_lip():
-    """lab.bound_analytic against an independent ODE shooting and the LIP formula."""
+    """lab.analysis.references against an independent ODE shooting and the LIP formula."""
     # Fig. 4 with the hip locked, by hand: a uniform 2 m rod of 70 kg about its end.
     I, m, l, lever = 70.0 * 2.0**2 / 3.0, 70.0, 1.0, 1.5
     rp = RigidPendulum.from_model(lab.double_pendulum())

@@ -17,10 +17,10 @@ import pytest
 
 import controllers
 from lab import cli
-from lab.disturbances import Impulse
-from lab.failure import FailureCriteria
-from lab.models import double_pendulum
-from lab.simulate import simulate
+from lab.core.disturbances import Impulse
+from lab.core.failure import FailureCriteria
+from lab.core.models import double_pendulum, parse_model, parse_value
+from lab.sim.simulate import simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -110,13 +110,13 @@ def test_max_impulse_with_friction_judges_slipping(tmp_path, capsys):
 
 
 def test_value_and_model_parsing():
-    assert cli.parse_value("0.5") == 0.5 and cli.parse_value("[1, 2]") == [1, 2]
-    assert cli.parse_value("printed") == "printed"
-    assert cli.parse_model("table2") == (
+    assert parse_value("0.5") == 0.5 and parse_value("[1, 2]") == [1, 2]
+    assert parse_value("printed") == "printed"
+    assert parse_model("table2") == (
         "double_pendulum",
         {"m1": 25.0, "m2": 45.0, "L1": 0.9, "L2": 0.5},
     )
-    assert cli.parse_model("double_pendulum:m1=30") == ("double_pendulum", {"m1": 30})
+    assert parse_model("double_pendulum:m1=30") == ("double_pendulum", {"m1": 30})
 
 
 def test_extension_modules_add_their_subcommands(tmp_path, monkeypatch):

@@ -109,7 +109,7 @@ def test_recovers_above_the_papers_23Ns_where_copr_falls(dip, copr, hip):
     assert b.recovered, b.failure_detail
     # parked at theta = pi/2 - 0.05; 0.04 rad of room for the closed loop's torque lag
     assert np.abs(b.q[:, 1]).max() < np.pi / 2 - 0.01
-    assert np.abs(b.cop).max() <= 0.1 + 1e-3  # the failure rule's 1 mm (lab.failure)
+    assert np.abs(b.cop).max() <= 0.1 + 1e-3  # the failure rule's 1 mm (lab.core.failure)
     assert np.abs(b.tau[:, 1]).max() < hip.torque_limit_Nm
 
 
@@ -152,7 +152,7 @@ def test_three_links(dip):
     tr = lab.simulate(biped, controllers.make("copr_hip", biped), lab.Impulse(10.0))
     assert tr.recovered, tr.failure_detail
     assert np.abs(tr.q[:, 1:]).max() < np.pi / 2 - 0.05  # theta itself: no overshoot
-    assert np.abs(tr.cop).max() <= 0.1 + 1e-3  # the failure rule's 1 mm (lab.failure)
+    assert np.abs(tr.cop).max() <= 0.1 + 1e-3  # the failure rule's 1 mm (lab.core.failure)
 
 
 def test_parameters_are_copr_s_plus_its_own(dip):

@@ -1,7 +1,7 @@
-"""lab.human: Fig. 10 (Section III.B, Table II) and the push fit behind a recording.
+"""lab.analysis.human: Fig. 10 (Section III.B, Table II) and the push fit behind a recording.
 
 Oracles: the push the shipped synthetic recording was made with (its header and
-lab.human.EXAMPLE_TRUTH), the known noise level of a constructed signal, and a
+lab.analysis.human.EXAMPLE_TRUTH), the known noise level of a constructed signal, and a
 noise-free recording that a correct fit must reproduce exactly.
 """
 
@@ -12,7 +12,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from lab import human
+from lab.analysis import human
+from lab.cli import human as cli_human
 
 
 @pytest.fixture(scope="module")
@@ -150,7 +151,7 @@ def test_bad_recordings_are_refused_with_the_reason(tmp_path, text, match):
 def test_cli_parses():
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="command")
-    human.add_cli(sub)
+    cli_human.add_cli(sub)
     args = parser.parse_args(["compare-human", "rec.csv", "--out", "x.png", "--baseline"])
     assert (args.file, args.out, args.baseline) == ("rec.csv", "x.png", True)
-    assert args.func is human._cli
+    assert args.func is cli_human._cli

@@ -1,4 +1,4 @@
-"""lab.imperfections through lab.simulate: each imperfection does what it says, and
+"""lab.sim.imperfections through lab.simulate: each imperfection does what it says, and
 none of them at all changes nothing."""
 
 import math
@@ -10,7 +10,7 @@ import pytest
 import controllers
 import lab
 from controllers.base import Command
-from lab.imperfections import Actuation, Sensing, perturbed
+from lab.sim.imperfections import Actuation, Sensing, perturbed
 
 
 class Constant:

@@ -1,16 +1,15 @@
-"""lab.models: the chain builder against a hand derivation, finite differences and
+"""lab.core.models: the chain builder against a hand derivation, finite differences and
 the paper's published LQR gain."""
 
 import math
-import tomllib
-from pathlib import Path
 
 import control
 import numpy as np
 import pytest
 
 import lab
-from lab.params import ChainParams, Link
+from lab.core.paper import paper_data
+from lab.core.params import ChainParams, Link
 
 G = 9.81
 RNG = np.random.default_rng(7)
@@ -149,7 +148,7 @@ def test_lqr_gain_equals_paper_K_LQR(fig4):
     gives the published K_LQR; the paper prints four significant digits, so 0.1 %."""
     K_text = np.array([[1383.0, 347.6, 508.2, 151.0], [299.2, 366.6, 131.6, 77.62]])
     # the data the tables read carries the same transcription
-    paper = tomllib.loads((Path(__file__).parents[1] / "data" / "paper.toml").read_text())
+    paper = paper_data()
     np.testing.assert_array_equal(np.array(paper["lqr"]["K_LQR"]), K_text)
     assert paper["lqr"]["Q_diag"] == [1e4, 1e6, 1.0, 10.0]
     A, B = fig4.linearize()

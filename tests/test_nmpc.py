@@ -11,7 +11,7 @@ import pytest
 
 import controllers
 import lab
-from lab.bound_plan import RecoveryPlanner, plan_torque
+from lab.trajopt.planner import RecoveryPlanner, plan_torque
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +45,7 @@ def test_plan_starts_at_the_state_and_ends_at_rest_with_its_margins(fig4):
     with the model's own forward-dynamics grf) the excursions stay inside the real
     foot, which is what the margins are for."""
     planner = RecoveryPlanner(fig4)  # 60 intervals of 50 ms, 7 points each
-    x0 = np.concatenate([[0.0, 0.0], 20.0 * lab.bound.impulse_velocity(fig4)])
+    x0 = np.concatenate([[0.0, 0.0], 20.0 * lab.trajopt.transcription.impulse_velocity(fig4)])
     plan = planner.plan(0.0, x0)
     assert plan.success, plan.status
     nodes = 0.5 * (1.0 - np.cos(np.pi * np.arange(7) / 6))

@@ -7,9 +7,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from lab import runner as R
-from lab import study as S
-from lab.robustness import ranking
+from lab.analysis.robustness import ranking
+from lab.engine import executors, plan
+from lab.engine import runner as R
+from lab.engine import study as S
+from lab.engine import table as T
 
 SEARCH = {"low_Ns": 0.0, "high_Ns": 30.0, "resolution_Ns": 0.5, "probes": 7}
 IDEAL = {
@@ -22,9 +24,9 @@ METRICS = ["max_impulse_Ns", "first_failure", "max_cop_m", "max_q1_rad", "effort
 
 
 def run(*studies, **kw):
-    kw.setdefault("executor", R.SerialExecutor())
+    kw.setdefault("executor", executors.SerialExecutor())
     kw.setdefault("window", 1)
-    tables, _ = R.run_studies(list(studies), write=False, **kw)
+    tables, _ = R.run_studies(list(studies), **kw)
     return tables
 
 
@@ -75,11 +77,11 @@ def test_imperfections_change_the_result_and_seeds_repeat_on_any_executor(store_
     ideal_lqr = S.from_dict(dict(IDEAL, controller=[{"name": "lqr"}]))
     both = run(st, ideal_lqr, out=store_dir / "a")
     serial, ideal = both["noisy"], both["ideal"]
-    with R.make_executor(jobs=2) as (pool, _, window):
+    with executors.make_executor(jobs=2) as (pool, _, window):
         pooled = run(st, out=store_dir / "b", executor=pool, window=window)["noisy"]
     pd.testing.assert_frame_equal(
-        serial.drop(columns=list(R.TIMING_COLUMNS) + ["case_key"], errors="ignore"),
-        pooled.drop(columns=list(R.TIMING_COLUMNS) + ["case_key"], errors="ignore"),
+        serial.drop(columns=list(T.TIMING_COLUMNS) + ["case_key"], errors="ignore"),
+        pooled.drop(columns=list(T.TIMING_COLUMNS) + ["case_key"], errors="ignore"),
     )
     assert list(serial["seed"].fillna(-1)) == [0, 1, -1, -1]
     # every imperfection moves the largest survivable impulse off the ideal one
@@ -101,7 +103,7 @@ def test_grid_points_and_directions_expand_into_cases():
             "controller": [{"name": "lqr"}],
         }
     )
-    cases = R.grid_disturbances(st)
+    cases = plan.grid_disturbances(st)
     assert len(cases) == 2 * 2 * 2
     assert {(c["link"], c["at_frac"]) for c in cases} == {(-1, 0.5), (0, 1.0)}
     assert sorted({c["force_N"] for c in cases}) == [-200.0, -100.0, 100.0, 200.0]
@@ -146,8 +148,8 @@ def test_ranking_from_a_constructed_table():
 
 
 def test_push_map_plot_is_written(tmp_path):
-    from lab.models import double_pendulum
-    from lab.robustness import plot_push_map
+    from lab.core.models import double_pendulum
+    from lab.reports.plots import plot_push_map
 
     F, T = np.meshgrid([100.0, 300.0, 900.0], [0.02, 0.1, 0.5], indexing="ij")
     t = pd.DataFrame(

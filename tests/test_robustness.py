@@ -1,4 +1,4 @@
-"""lab.robustness: the analytic push limit against a direct integration of the LIP."""
+"""lab.analysis.robustness: the analytic push limit against a direct integration of the LIP."""
 
 import math
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from lab.robustness import lip_push_limit_N, lip_reference
+from lab.analysis.robustness import lip_push_limit_N, lip_reference
 
 
 def capture_point_after(F, T, m=70.0, z=1.0, d=0.1, g=9.81):

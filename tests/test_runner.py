@@ -19,12 +19,15 @@ import pytest
 
 import controllers
 import lab
-from lab import metrics, runner
-from lab import study as S
-from lab.disturbances import Impulse
-from lab.failure import FailureCriteria
-from lab.models import double_pendulum
-from lab.simulate import simulate
+from lab.core.disturbances import Impulse
+from lab.core.failure import FailureCriteria
+from lab.core.models import double_pendulum
+from lab.engine import cases, executors, plan, runner, store
+from lab.engine import search as engine_search
+from lab.engine import study as S
+from lab.engine import table as T
+from lab.sim import metrics
+from lab.sim.simulate import simulate
 
 SEARCH = """
 [study]
@@ -81,7 +84,7 @@ def test_bisection_finds_a_known_threshold():
         calls.append(x)
         return x < 7.35
 
-    s = runner.bisect(spec(), survives)
+    s = engine_search.bisect(spec(), survives)
     out = s.summary()
     assert out["max_impulse_Ns"] == 7.3 and out["first_failure_Ns"] == 7.4
     assert out["monotone"] and out["outcome"] == "bracketed"
@@ -93,17 +96,17 @@ def test_bisection_finds_a_known_threshold():
 def test_bisection_reports_non_monotone_probes():
     # Survives below 5 and again at 10: the probe at 10 reveals it; the result is the
     # edge below the first failure.
-    s = runner.bisect(spec(), lambda x: x < 4.05 or abs(x - 10.0) < 1e-9)
+    s = engine_search.bisect(spec(), lambda x: x < 4.05 or abs(x - 10.0) < 1e-9)
     out = s.summary()
     assert not out["monotone"] and out["non_monotone_Ns"] == "10"
     assert out["max_impulse_Ns"] == 4.0
 
 
 def test_bisection_at_the_bracket_ends():
-    top = runner.bisect(spec(), lambda x: True).summary()
+    top = engine_search.bisect(spec(), lambda x: True).summary()
     assert top["max_impulse_Ns"] == 20.0 and "whole bracket" in top["outcome"]
     assert math.isnan(top["first_failure_Ns"])
-    low = runner.bisect(spec(), lambda x: False).summary()
+    low = engine_search.bisect(spec(), lambda x: False).summary()
     assert math.isnan(low["max_impulse_Ns"]) and "low end" in low["outcome"]
 
 
@@ -195,7 +198,7 @@ def test_solver_stats_take_one_value_per_control_sample():
 def serial_search(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("serial")
     st = study(tmp, SEARCH)
-    tables, stats = runner.run_studies([st], out=tmp / "out", jobs=1)
+    tables, stats = lab.run_studies([st], out=tmp / "out", jobs=1)
     return st, tables["small"], stats, tmp
 
 
@@ -238,7 +241,7 @@ def test_a_second_run_takes_every_case_from_the_store(serial_search):
     assert stats.computed > 0 and stats.from_store == 0
     again, stats2 = runner.run_studies([st], out=tmp / "out", jobs=1)
     assert stats2.computed == 0 and stats2.from_store == stats.computed
-    assert runner.table_equal(table, again["small"], ignore=())
+    assert T.table_equal(table, again["small"], ignore=())
     # Each probe is a stored case of the study, readable as a DataFrame.
     cases = lab.read_cases(tmp / "out", study="small")
     assert len(cases) == stats.computed
@@ -271,28 +274,28 @@ def test_an_interrupted_search_resumes_without_redoing_probes(serial_search, tmp
     assert len(lab.read_cases(tmp_path)) == 9
     tables, resumed = runner.run_studies([st], out=tmp_path, jobs=1)
     assert resumed.from_store == 9 and resumed.computed == stats.computed - 9
-    assert runner.table_equal(table, tables["small"], ignore=KEY)
+    assert T.table_equal(table, tables["small"], ignore=KEY)
 
 
 def test_workers_build_each_continuous_controller_once(serial_search):
     st, _, _, _ = serial_search
     c = st.controllers[0]
     desc = {
-        **runner._base_desc(st, c, "test"),
-        "disturbance": runner._dist_desc(st, impulse_Ns=1.0),
+        **plan.base_desc(st, c, "test"),
+        "disturbance": plan.dist_desc(st, impulse_Ns=1.0),
     }
-    runner.run_case(desc)
-    key = runner.case_key({"model": desc["model"], "controller": desc["controller"]})
-    n, obj = len(runner._CONTROLLERS), runner._CONTROLLERS[key]
-    runner.run_case({**desc, "disturbance": runner._dist_desc(st, impulse_Ns=2.0)})
-    assert len(runner._CONTROLLERS) == n and runner._CONTROLLERS[key] is obj
+    cases.run_case(desc)
+    key = store.case_key({"model": desc["model"], "controller": desc["controller"]})
+    n, obj = len(cases._CONTROLLERS), cases._CONTROLLERS[key]
+    cases.run_case({**desc, "disturbance": plan.dist_desc(st, impulse_Ns=2.0)})
+    assert len(cases._CONTROLLERS) == n and cases._CONTROLLERS[key] is obj
 
 
 def test_process_pool_gives_the_serial_table_bit_for_bit(serial_search, tmp_path):
     st, table, _, _ = serial_search
-    tables, stats = runner.run_studies([st], out=tmp_path, jobs=2)
+    tables, stats = lab.run_studies([st], out=tmp_path, jobs=2)
     assert "process pool" in stats.executor
-    assert runner.table_equal(table, tables["small"], ignore=KEY)
+    assert T.table_equal(table, tables["small"], ignore=KEY)
     csv = (tmp_path / "small" / "table.csv").read_text().splitlines()
     ref = (serial_search[3] / "out" / "small" / "table.csv").read_text().splitlines()
     assert [r.rsplit(",", 1)[0] for r in csv] == [r.rsplit(",", 1)[0] for r in ref]
@@ -305,10 +308,10 @@ def test_dask_local_cluster_gives_the_serial_table(serial_search, tmp_path):
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
     ) as cluster:
         tables, stats = runner.run_studies(
-            [st], out=tmp_path, scheduler=cluster.scheduler_address, write=False
+            [st], out=tmp_path, scheduler=cluster.scheduler_address
         )
     assert "dask" in stats.executor and stats.computed > 0
-    assert runner.table_equal(table, tables["small"], ignore=KEY)
+    assert T.table_equal(table, tables["small"], ignore=KEY)
 
 
 # --- grids, errors, bounds ----------------------------------------------------------------
@@ -316,7 +319,7 @@ def test_dask_local_cluster_gives_the_serial_table(serial_search, tmp_path):
 
 def test_grid_study_has_one_row_per_case(tmp_path):
     st = study(tmp_path, GRID)
-    table = runner.run_study(st, out=tmp_path / "out", jobs=1)
+    table = lab.run_study(st, out=tmp_path / "out", jobs=1)
     assert len(table) == 6
     assert list(table["impulse_Ns"]) == [5.0, 12.0, 20.0] * 2
     lqr = table[table["controller"] == "lqr"].set_index("impulse_Ns")
@@ -349,7 +352,7 @@ def test_run_case_records_an_exception_instead_of_raising():
         "trajectory_dt_s": None,
         "code": "test",
     }
-    rec = runner.run_case(st_desc)
+    rec = cases.run_case(st_desc)
     assert rec["status"] == "error" and "t_final" in rec["error"]
 
 
@@ -383,11 +386,11 @@ def test_a_failing_case_is_recorded_and_the_study_goes_on(tmp_path):
 
 
 def test_bound_columns_without_lab_bound_are_nan_and_say_so(tmp_path, monkeypatch):
-    monkeypatch.setattr(runner, "bound_available", lambda: (False, "lab.bound missing"))
+    monkeypatch.setattr(runner, "bound_available", lambda: (False, "lab.analysis.bound missing"))
     st = study(tmp_path, GRID + "[bound]\nenabled = true\n")
-    table = runner.run_study(st, out=tmp_path / "out", jobs=1, write=False)
+    table = runner.run_study(st, out=tmp_path / "out", jobs=1)
     assert table["bound_Ns"].isna().all() and table["fraction_of_bound"].isna().all()
-    assert any("lab.bound missing" in n for n in table.attrs["notes"])
+    assert any("lab.analysis.bound missing" in n for n in table.attrs["notes"])
 
 
 def test_bound_columns_come_from_recoverability_bound(tmp_path, monkeypatch):
@@ -399,10 +402,10 @@ def test_bound_columns_come_from_recoverability_bound(tmp_path, monkeypatch):
         seen.update(point=disturbance_point, foot=foot, nq=model.nq)
         return SimpleNamespace(impulse_Ns=25.0, success=True, status="fake")
 
-    monkeypatch.setattr(lab, "recoverability_bound", fake_bound, raising=False)
+    monkeypatch.setattr(lab.analysis.bound, "recoverability_bound", fake_bound)
     monkeypatch.setattr(runner, "bound_available", lambda: (True, ""))
     st = study(tmp_path, GRID + "[bound]\nenabled = true\n")
-    table = runner.run_study(st, out=tmp_path / "out", jobs=1, write=False)
+    table = runner.run_study(st, out=tmp_path / "out", jobs=1)
     assert seen == {"point": (-1, 0.5), "foot": (-0.1, 0.1), "nq": 2}
     assert (table["bound_Ns"] == 25.0).all()
     np.testing.assert_array_equal(table["fraction_of_bound"], table["impulse_Ns"] / 25.0)
@@ -418,7 +421,7 @@ def test_sampled_controller_in_a_study(tmp_path):
             "controller": [{"name": "clqr"}],
         }
     )
-    table = runner.run_study(st, jobs=1, write=False, out=tmp_path)
+    table = runner.run_study(st, jobs=1, out=tmp_path)
     row = table.iloc[0]
     assert row["error"] == "" and bool(row["survived"])
     assert row["solve_us_p50"] > 0 and row["solve_us_max"] >= row["solve_us_p95"]
@@ -434,7 +437,7 @@ def test_paper_ordering_with_clqr(serial_search):
     _, _, _, tmp = serial_search
     text = SEARCH + '[[controller]]\nname = "clqr"\nparams = {{ horizon_s = 1.0 }}\n'
     st = study(tmp, text, name="small-clqr")
-    tables, stats = runner.run_studies([st], out=tmp / "out", jobs=2, write=False)
+    tables, stats = runner.run_studies([st], out=tmp / "out", jobs=2)
     v = dict(zip(tables["small-clqr"]["controller"], tables["small-clqr"]["max_impulse_Ns"]))
     assert v["lqr"] < v["lqr_sat"] < v["clqr"] < v["copr"]
     assert stats.from_store >= 3 * 7  # the other three searches' probes at least
@@ -443,8 +446,8 @@ def test_paper_ordering_with_clqr(serial_search):
 def test_table_equal_ignores_only_the_timing_columns():
     a = pd.DataFrame({"x": [1.0, math.nan], "solve_us_p50": [3.0, 4.0]})
     b = a.assign(solve_us_p50=[5.0, 6.0])
-    assert runner.table_equal(a, b) and not runner.table_equal(a, b, ignore=())
-    assert not runner.table_equal(a, a.assign(x=[1.0 + 1e-15, math.nan]))
+    assert T.table_equal(a, b) and not T.table_equal(a, b, ignore=())
+    assert not T.table_equal(a, a.assign(x=[1.0 + 1e-15, math.nan]))
 
 
 def test_without_dask_the_scheduler_option_says_what_to_install(monkeypatch):
@@ -452,5 +455,5 @@ def test_without_dask_the_scheduler_option_says_what_to_install(monkeypatch):
 
     monkeypatch.setitem(sys.modules, "dask.distributed", None)  # import fails
     with pytest.raises(ValueError, match=r"balance-lab\[distributed\]"):
-        with runner.make_executor(scheduler="tcp://127.0.0.1:1"):
+        with executors.make_executor(scheduler="tcp://127.0.0.1:1"):
             pass

@@ -1,4 +1,4 @@
-"""lab.simulate, lab.disturbances and lab.failure: physics that must hold whatever
+"""lab.simulate, lab.core.disturbances and lab.core.failure: physics that must hold whatever
 the controller, checked against analysis."""
 
 import math
@@ -10,7 +10,7 @@ import pytest
 import controllers
 import lab
 from controllers.base import Command, Law
-from lab.failure import FailureCriteria
+from lab.core.failure import FailureCriteria
 
 
 class Passive:
@@ -104,7 +104,7 @@ def test_impulse_changes_angular_momentum_about_ankle_by_p_times_height(dip, q0)
     tr = lab.simulate(dip, Passive(dip), lab.Impulse(p), t_final=1e-4, dt=1e-4, x0=x0)
     # the recorded state after one step includes one RK4 step of gravity: compare
     # the jump itself, through the plant's own jump Function
-    from lab import rollout
+    from lab.sim import rollout
 
     _, jump, _ = rollout.plant(dip, 1e-4, 1)
     x_plus = np.array(jump(x0, [p], np.array([[0.0], [1.0]]), [0.5])).ravel()
@@ -124,7 +124,7 @@ def test_impulse_on_pinned_rod_shares_momentum_with_the_ground():
     a uniform rod pinned at its base and struck at its middle, analysis gives
     omega = p (L/2) / (m L^2 / 3), so m x_cm' = (3/4) p (the ground takes p / 4)."""
     rod = lab.build_model(lab.ChainParams(links=(lab.Link(10.0, 2.0),)))
-    from lab import rollout
+    from lab.sim import rollout
 
     _, jump, _ = rollout.plant(rod, 1e-4, 1)
     x_plus = np.array(jump(np.zeros(2), [4.0], np.array([[1.0]]), [0.5])).ravel()

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from lab.store import (
+from lab.engine.store import (
     Store,
     bytes_to_frame,
     canonical_json,

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 import controllers
-from lab import study as S
-from lab.models import double_pendulum
+from lab.core.models import double_pendulum
+from lab.core.paper import paper_data, paper_max_impulse
+from lab.engine import study as S
 
 MINIMAL = """
 [disturbance]
@@ -219,11 +220,11 @@ def test_the_study_foot_reaches_controllers_that_take_one(tmp_path):
 
 
 def test_paper_numbers():
-    d = S.paper_data()
-    assert S.paper_max_impulse("copr", d) == (23.0, "stated in text, Section III.A")
-    assert S.paper_max_impulse("clqr", d)[0] == 21.0
+    d = paper_data()
+    assert paper_max_impulse("copr", d) == (23.0, "stated in text, Section III.A")
+    assert paper_max_impulse("clqr", d)[0] == 21.0
     for name in ("lqr", "lqr_sat"):
-        value, note = S.paper_max_impulse(name, d)
+        value, note = paper_max_impulse(name, d)
         assert np.isnan(value) and note == "bar chart only, no number published"
     assert d["foot"]["foot_m"] == [-0.1, 0.1]
     assert d["table_I"]["k_CMp"] == 400.0 and d["table_I"]["K_tau_diag"] == [1e4, 1e4]
@@ -235,7 +236,7 @@ def test_paper_K_LQR_matches_the_gain_from_its_Q_and_R():
     # (77.62 is rounded to 0.065 %).
     from controllers.lqr import lqr_gain
 
-    d = S.paper_data()
+    d = paper_data()
     m = d["fig4_model"]
     model = double_pendulum(m["m1_kg"], m["m2_kg"], m["L1_m"], m["L2_m"])
     K = lqr_gain(model, d["lqr"]["Q_diag"], d["lqr"]["R_diag"])
@@ -261,7 +262,7 @@ def test_the_papers_impulses_attach_only_to_the_fig4_model():
     paper-fig10 must not carry them."""
     fig10 = S.load("paper-fig10")
     assert all(c.paper is None for c in fig10.controllers)
-    assert math.isnan(S.paper_max_impulse(None)[0])
+    assert math.isnan(paper_max_impulse(None)[0])
     fig6 = S.load("paper-fig6")
     assert {c.name: c.paper for c in fig6.controllers}["copr"] == "copr"
 

@@ -15,7 +15,7 @@ import controllers
 import lab
 from controllers.copr import CoPRegulator
 from controllers.tracking import bent_knee_posture, fitted_model_params, generalized_inverse
-from lab.params import TABLE_III
+from lab.core.params import TABLE_III
 from studies import model_tracking as mt
 
 RNG = np.random.default_rng(5)

@@ -9,7 +9,7 @@
 * ``manifest.json``: the resolved study, package versions, git commit, the code
   fingerprint of the cases, the executor, case counts and wall time;
 * ``trajectories/*.csv``: time series of the trials, when the study keeps them;
-* ``*.png``: the study's plots (:mod:`lab.plots`).
+* ``*.png``: the study's plots (:mod:`lab.reports.plots`).
 """
 
 from __future__ import annotations
@@ -24,7 +24,11 @@ from pathlib import Path
 
 import pandas as pd
 
-from lab.runner import ROOT, TIMING_COLUMNS, package_versions
+from lab.analysis.robustness import ranking
+from lab.core.paper import ROOT
+from lab.engine.cases import package_versions
+from lab.engine.table import TIMING_COLUMNS
+from lab.reports import plots
 
 MANIFEST_PACKAGES = (
     "balance-lab",
@@ -98,8 +102,11 @@ def write_study(study, table: pd.DataFrame, folder: Path, stats, store, latex=No
     files = ["table.csv"]
     if study.output.trajectories:
         files += write_trajectories(table, folder / "trajectories", store)
-    from lab import plots
-
+    if "ranking" in study.output.plots:
+        rank = ranking(table)
+        rank.to_csv(folder / "ranking.csv", index=False)
+        (folder / "ranking.md").write_text(to_markdown(rank) + "\n")
+        files += ["ranking.csv", "ranking.md"]
     files += [p.name for p in plots.make_plots(study, table, store, folder)]
     # After the plots, so that a plot's failure note reaches the Markdown.
     (folder / "table.md").write_text(to_markdown(table))

@@ -1,6 +1,6 @@
 """CasADi builders of planar serial chains, compiled once into named Functions.
 
-This module (with :mod:`lab.rollout`, which compiles closed loops) is the only place
+This module (with :mod:`lab.sim.rollout`, which compiles closed loops) is the only place
 where CasADi symbols are created.  Everything else calls the compiled Functions and
 gets numpy arrays back, or calls them on expressions handed to it by a builder.
 
@@ -21,13 +21,15 @@ holding the lean is negative).
 
 from __future__ import annotations
 
+import tomllib
 from dataclasses import dataclass
 from types import MappingProxyType, SimpleNamespace
 
 import casadi as ca
 import numpy as np
 
-from lab.params import ChainParams, double_pendulum_params, planar_biped_params
+from lab.core.paper import paper_data
+from lab.core.params import ChainParams, double_pendulum_params, planar_biped_params
 
 
 def _link_frames(params: ChainParams, q):
@@ -300,3 +302,71 @@ def double_pendulum(m1=35.0, m2=35.0, L1=1.0, L2=1.0, **kw) -> Model:
 def planar_biped(**kw) -> Model:
     """The 3-link planar biped of Table III (tibia, femur, torso)."""
     return build_model(planar_biped_params(**kw))
+
+
+# --- the model registry: every builder and alias the lab knows, written once ------------
+
+# A builder name -> its parameter function; the model is ``build_model(params)``.
+MODEL_PARAMS = {
+    "double_pendulum": double_pendulum_params,
+    "planar_biped": planar_biped_params,
+}
+
+
+def _table_ii_params() -> dict:
+    t = paper_data()["table_II"]
+    return {"m1": t["m1_kg"], "m2": t["m2_kg"], "L1": t["L1_m"], "L2": t["L2_m"]}
+
+
+# Short names for the models of the paper: alias -> (builder, parameters).
+MODEL_ALIASES = {
+    "fig4": ("double_pendulum", {}),
+    "table2": ("double_pendulum", _table_ii_params()),
+    "biped": ("planar_biped", {}),
+}
+
+
+def model_params(builder: str, params: dict | None = None) -> ChainParams:
+    """The :class:`ChainParams` of model ``builder`` (a name of :data:`MODEL_PARAMS`)."""
+    if builder not in MODEL_PARAMS:
+        raise ValueError(
+            f"model builder = {builder!r} is not allowed: choose one of {', '.join(MODEL_PARAMS)}"
+            f" (or an alias: {', '.join(MODEL_ALIASES)})"
+        )
+    return MODEL_PARAMS[builder](**(params or {}))
+
+
+def make_model(builder: str, params: dict | None = None) -> Model:
+    """Model ``builder`` built with ``params``: ``make_model("double_pendulum", {"m1": 30})``."""
+    return build_model(model_params(builder, params))
+
+
+def parse_model(text: str) -> tuple[str, dict]:
+    """``fig4``, ``table2``, ``biped``, or ``BUILDER[:k=v,...]`` -> (builder, params).
+    Values are read as TOML (numbers, booleans, strings)."""
+    name, _, rest = text.partition(":")
+    builder, params = MODEL_ALIASES.get(name, (name, {}))
+    params = {**params, **parse_assignments([p for p in rest.split(",") if p], "--model parameter")}
+    if builder not in MODEL_PARAMS:
+        model_params(builder)  # the error that names the choices
+    return builder, params
+
+
+def parse_assignments(items, what: str) -> dict:
+    """``["k=v", ...]`` -> ``{k: value}``, each value read by :func:`parse_value`."""
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"{what} {item!r} is not allowed: write NAME=VALUE")
+        out[key.strip()] = parse_value(value.strip())
+    return out
+
+
+def parse_value(text: str):
+    """A value written on a command line, read as TOML (numbers, lists, booleans), else
+    the string itself."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text

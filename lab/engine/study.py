@@ -37,17 +37,17 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from lab.failure import FailureCriteria
+from lab.core.failure import FailureCriteria
+from lab.core.models import MODEL_PARAMS, model_params
+from lab.core.paper import ROOT, paper_data
 
-ROOT = Path(__file__).resolve().parent.parent
 STUDY_DIR = ROOT / "studies"
-PAPER_FILE = ROOT / "data" / "paper.toml"
 
 # The lab's standard trial length [s]: failure "not back at upright rest by t_final"
 # depends on it, so a study that changes it must say why (``[simulation] note``).
 STANDARD_T_FINAL_S = 5.0
 
-MODEL_BUILDERS = ("double_pendulum", "planar_biped")
+MODEL_BUILDERS = tuple(MODEL_PARAMS)
 DISTURBANCE_KINDS = ("impulse", "push")
 PLOT_KINDS = ("bars", "response", "compare", "sweep", "push_map", "ranking", "animation")
 
@@ -80,7 +80,7 @@ def params_dict(params: Params) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """``[model]``: a builder of :mod:`lab.models` and its parameters."""
+    """``[model]``: a builder of :mod:`lab.core.models` and its parameters."""
 
     builder: str = "double_pendulum"
     params: Params = ()
@@ -122,8 +122,8 @@ class DisturbanceSpec:
 class ImperfectionSpec:
     """One ``[[imperfection]]`` (after merging the study's ``[sensing]``,
     ``[actuation]`` and ``[plant]`` defaults and expanding its ``seeds``): the keyword
-    arguments of :class:`lab.imperfections.Sensing`, :class:`~lab.imperfections.Actuation`
-    and :func:`lab.imperfections.perturbed`.  All three empty is the ideal case."""
+    arguments of :class:`lab.sim.imperfections.Sensing`, :class:`~lab.sim.imperfections.Actuation`
+    and :func:`lab.sim.imperfections.perturbed`.  All three empty is the ideal case."""
 
     name: str
     sensing: Params = ()
@@ -335,19 +335,6 @@ def _params(t: _Table, key: str) -> Params:
 # --- paper data --------------------------------------------------------------------
 
 
-def paper_data(path: str | Path = PAPER_FILE) -> dict:
-    """``data/paper.toml``: the paper's published parameters and numbers."""
-    with open(path, "rb") as f:
-        return tomllib.load(f)
-
-
-def paper_max_impulse(key: str | None, data: dict | None = None) -> tuple[float, str]:
-    """(the paper's largest survivable impulse [N s] or NaN, a note saying where from)."""
-    data = paper_data() if data is None else data
-    entry = data.get("max_impulse", {}).get(key or "", None)
-    if entry is None:
-        return math.nan, "not in the paper"
-    return float(entry.get("value_Ns", math.nan)), str(entry.get("note", ""))
 
 
 # --- loading -----------------------------------------------------------------------
@@ -555,8 +542,7 @@ def _imperfections(top: _Table, model: ModelSpec, file: str) -> tuple[Imperfecti
     """``[sensing]``, ``[actuation]``, ``[plant]`` (defaults for every entry) and
     ``[[imperfection]]`` entries: ``name``, the same three tables, and ``seeds`` (one
     case per seed: it seeds the sensing noise and the plant's random draws)."""
-    from lab import params as P
-    from lab.imperfections import Actuation, Sensing, perturbed
+    from lab.sim.imperfections import Actuation, Sensing, perturbed
 
     base = {k: top.get(k, {}, dict) for k in ("sensing", "actuation", "plant")}
     entries = top.get("imperfection", [], list)
@@ -564,8 +550,7 @@ def _imperfections(top: _Table, model: ModelSpec, file: str) -> tuple[Imperfecti
         return ()
     if not entries:
         entries = [{"name": "imperfect"}]
-    build = {"double_pendulum": P.double_pendulum_params, "planar_biped": P.planar_biped_params}
-    nominal = build[model.builder](**params_dict(model.params))
+    nominal = model_params(model.builder, params_dict(model.params))
     out = []
     for i, entry in enumerate(entries):
         t = _Table(entry, f"[[imperfection]] #{i + 1} ", file)
@@ -609,11 +594,9 @@ def _freeze_items(d: dict) -> Params:
 
 
 def _check_model(model: ModelSpec, file: str) -> None:
-    from lab import params as P
 
-    build = {"double_pendulum": P.double_pendulum_params, "planar_biped": P.planar_biped_params}
     try:
-        build[model.builder](**params_dict(model.params))
+        model_params(model.builder, params_dict(model.params))
     except (TypeError, ValueError) as err:
         raise ValueError(f"{file}: [model] params: {err}") from None
 
@@ -736,7 +719,7 @@ def check_runnable(study: Study) -> dict[tuple[str, str], str]:
             f"which {'is' if len(missing) == 1 else 'are'} not registered; "
             f"available: {', '.join(controllers.available())}"
         )
-    from lab.models import build_model
+    from lab.core.models import build_model
 
     model = build_model(_model_params(study.model))
     kinds = {}
@@ -759,10 +742,8 @@ def check_runnable(study: Study) -> dict[tuple[str, str], str]:
 
 
 def _model_params(spec: ModelSpec):
-    from lab import params as P
 
-    build = {"double_pendulum": P.double_pendulum_params, "planar_biped": P.planar_biped_params}
-    return build[spec.builder](**params_dict(spec.params))
+    return model_params(spec.builder, params_dict(spec.params))
 
 
 def resolved_controller_params(study: Study, c: ControllerSpec) -> dict:

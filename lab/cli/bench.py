@@ -11,10 +11,10 @@ import time
 
 import numpy as np
 
-from lab import rollout
-from lab.disturbances import Impulse
-from lab.models import double_pendulum
-from lab.simulate import simulate
+from lab.core.disturbances import Impulse
+from lab.core.models import double_pendulum
+from lab.sim import rollout
+from lab.sim.simulate import simulate
 
 
 def timed(fn, repeats: int) -> list[float]:
@@ -143,3 +143,16 @@ def main(repeats: int = 7) -> None:
         print(line)
     for line in bench_clqr_backends():
         print(line)
+
+
+def _bench(args) -> int:
+    from lab.cli import bench
+
+    bench.main(repeats=args.repeats)
+    return 0
+
+
+def add_cli(sub) -> None:
+    b = sub.add_parser("bench", help="benchmarks: medians and spread, alternatives side by side")
+    b.add_argument("--repeats", type=int, default=7)
+    b.set_defaults(func=_bench)

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from lab.failure import FailureCriteria
+from lab.core.failure import FailureCriteria
 
 
 def _f(x) -> float:

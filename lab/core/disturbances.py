@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lab.params import check_positive, check_range
+from lab.core.params import check_positive, check_range
 
 
 def _check_point(link: int, at: float) -> None:
@@ -93,3 +93,14 @@ class Push:
 
 
 Disturbance = Impulse | Push
+
+
+def from_description(d: dict) -> Impulse | Push:
+    """The disturbance a case description names: ``{"kind": "impulse", "impulse_Ns",
+    "link", "at_frac", "t_s"}`` or ``{"kind": "push", "force_N", "duration_s", "link",
+    "at_frac", "t_s"}`` (as :mod:`lab.engine.plan` writes them)."""
+    if d["kind"] == "impulse":
+        return Impulse(d["impulse_Ns"], link=d["link"], at=d["at_frac"], t=d["t_s"])
+    if d["kind"] == "push":
+        return Push(d["force_N"], d["duration_s"], link=d["link"], at=d["at_frac"], t=d["t_s"])
+    raise ValueError(f"disturbance kind = {d['kind']!r} is not allowed: choose impulse or push")

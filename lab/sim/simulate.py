@@ -3,12 +3,12 @@
 Both controller kinds are served (see :mod:`controllers.base`):
 
 * continuous: the closed loop, internal controller state included, is one compiled
-  RK4 rollout (:mod:`lab.rollout`); stiff internal states such as the CoP
+  RK4 rollout (:mod:`lab.sim.rollout`); stiff internal states such as the CoP
   regulator's integrated torque (K_tau = 1e4) are integrated together with the plant.
 * sampled: ``control(t, x)`` is called every ``period_s``; between samples the plant
   runs as a compiled rollout with the torque held (zero-order hold).
 
-Failure detection runs vectorised over the finished trajectory (:mod:`lab.failure`).
+Failure detection runs vectorised over the finished trajectory (:mod:`lab.core.failure`).
 """
 
 from __future__ import annotations
@@ -20,11 +20,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from lab import rollout
-from lab.disturbances import Impulse, Push
-from lab.failure import FailureCriteria
-from lab.imperfections import Actuation, Measurement, Sensing
-from lab.params import check_positive
+from lab.core.disturbances import Impulse, Push
+from lab.core.failure import FailureCriteria
+from lab.core.params import check_positive
+from lab.sim import rollout
+from lab.sim.imperfections import Actuation, Measurement, Sensing
 
 
 @dataclass
@@ -32,7 +32,7 @@ class Trajectory:
     """A simulated trial.  Arrays are indexed by recorded sample ``k`` at ``t[k]``
     (the state just after any impulse landing at ``t[k]``);
     ``monitor`` holds per-interval extremes over every simulation step (see
-    :meth:`lab.failure.FailureCriteria.evaluate`)."""
+    :meth:`lab.core.failure.FailureCriteria.evaluate`)."""
 
     t: np.ndarray
     q: np.ndarray
@@ -128,7 +128,7 @@ def simulate(
 
     ``sensing`` (noise, delay, finite-difference rates) and ``actuation`` (torque and
     rate limits, actuator lag, a control period for continuous controllers) make the
-    trial imperfect (:mod:`lab.imperfections`); left at None, or ideal, the trial runs
+    trial imperfect (:mod:`lab.sim.imperfections`); left at None, or ideal, the trial runs
     exactly as without them.
 
     ``stop_on_failure`` ends a sampled controller's trial at the control period in
@@ -339,7 +339,7 @@ def _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k, dt, stop=None):
 
 
 # Continuous controllers under imperfect sensing run as one compiled rollout over the
-# control samples (lab.rollout.measured_samples), about 7x faster than the Python
+# control samples (lab.sim.rollout.measured_samples), about 7x faster than the Python
 # loop below; False runs the same trial through that loop, which the tests use as
 # an independent second implementation.
 COMPILED_MEASUREMENT = True
@@ -385,7 +385,7 @@ class _Imperfect:
 def _run_imperfect(
     model, controller, x0, fx, p, W, at, dt, record_dt, sensing, actuation, stop=None
 ):
-    """Sampled measurement, imperfect sensing and actuation (:mod:`lab.imperfections`).
+    """Sampled measurement, imperfect sensing and actuation (:mod:`lab.sim.imperfections`).
 
     Every control period the controller sees ``Measurement.observe(x)``; continuous
     controllers keep integrating their own state with the plant, the measurement held.

@@ -23,6 +23,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from lab.analysis.robustness import lip_push_limit_N, lip_reference, ranking  # noqa: E402
+
 
 def save(fig, path) -> Path:
     """Lay out, write (creating the folder) and close a figure; return its path."""
@@ -217,20 +219,15 @@ def _plots_of_kind(kind, study, table, store, folder) -> list[Path]:
             outcome = "recovered" if _survived(row["survived"]) else f"failed: {row['failure']}"
             title = f"{row['controller']} ({row['variant']}): {push_label(row)}, {outcome}"
             out.append(plot_response(frame, folder / f"{name}.png", title, foot))
-    elif kind == "animation":  # stick figures, one panel per controller (lab.animate)
-        from lab import animate
+    elif kind == "animation":  # stick figures, one panel per controller (lab.reports.animate)
+        from lab.reports import animate
 
         t_end = min(3.0, study.simulation.t_final_s)
         out.append(animate.animate_study(study.path, folder / f"{study.name}.gif", t_end=t_end))
     elif kind == "push_map":
         out += _push_maps(study, table, folder)
     elif kind == "ranking":
-        from lab import export, robustness
-
-        rank = robustness.ranking(table)
-        rank.to_csv(folder / "ranking.csv", index=False)
-        (folder / "ranking.md").write_text(export.to_markdown(rank) + "\n")
-        out.append(robustness.plot_ranking(rank, folder / "ranking.png", study.title))
+        out.append(plot_ranking(ranking(table), folder / "ranking.png", study.title))
     elif kind == "compare":
         for impulse, g in table.groupby("impulse_Ns", sort=True):
             what = push_label(g.iloc[0])
@@ -251,9 +248,9 @@ def _plots_of_kind(kind, study, table, store, folder) -> list[Path]:
 
 
 def _push_maps(study, table: pd.DataFrame, folder: Path) -> list[Path]:
-    """One push map (:func:`lab.robustness.plot_push_map`) per push point, direction
+    """One push map (:func:`lab.analysis.robustness.plot_push_map`) per push point, direction
     and imperfection; backward pushes are drawn with |force|."""
-    from lab import models, robustness
+    from lab.core import models
 
     model = getattr(models, study.model.builder)(**dict(study.model.params))
     t = table.assign(direction=np.sign(table["force_N"]).replace(0, 1.0))
@@ -272,6 +269,89 @@ def _push_maps(study, table: pd.DataFrame, folder: Path) -> list[Path]:
             "push_map", f"link{link}", f"at{at:g}", "fwd" if sign > 0 else "back", *key[3:]
         )
         out.append(
-            robustness.plot_push_map(g, folder / f"{name}.png", model, f"{study.name}: {where}")
+            plot_push_map(g, folder / f"{name}.png", model, f"{study.name}: {where}")
         )
     return out
+
+
+def plot_push_map(table: pd.DataFrame, path: str | Path, model=None, title: str = "") -> Path:
+    """One survival region per controller (force x duration) on the same axes, the
+    linear inverted pendulum's ankle-strategy curve drawn for reference."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.0, 4.8))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    styles = ["-", "--", "-.", ":"]
+    groups = list(table.groupby(["controller", "variant"], sort=True))
+    for i, ((ctrl, variant), df) in enumerate(groups):
+        label = ctrl if variant == "default" else f"{ctrl} ({variant})"
+        grid = df.pivot_table(index="force_N", columns="duration_s", values="survived")
+        F, T = np.meshgrid(grid.index.to_numpy(), grid.columns.to_numpy(), indexing="ij")
+        color, style = colors[i % len(colors)], styles[i % len(styles)]
+        ax.contourf(T, F, grid.to_numpy(float), levels=[0.5, 1.5], colors=[color], alpha=0.08)
+        ax.contour(
+            T,
+            F,
+            grid.to_numpy(float),
+            levels=[0.5],
+            colors=[color],
+            linewidths=2.0,
+            linestyles=[style],
+        )
+        ax.plot([], [], color=color, ls=style, lw=2.0, label=label)
+    if model is not None:
+        ref = lip_reference(model)
+        T = np.geomspace(table["duration_s"].min(), table["duration_s"].max(), 200)
+        ax.plot(
+            T,
+            lip_push_limit_N(T, ref["mass_kg"], ref["com_height_m"], ref["foot_m"]),
+            "k--",
+            lw=1.2,
+            label="LIP ankle strategy, m g d / (z_c (1 - e^{-wT}))",
+        )
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("push duration [s]")
+    ax.set_ylabel("push force [N]")
+    ax.set_ylim(float(table["force_N"].min()), float(table["force_N"].max()))
+    ax.set_title(title or "survival region per controller", fontsize=10)
+    ax.text(0.01, 0.01, "below each curve: recovered", transform=ax.transAxes, fontsize=8)
+    ax.legend(fontsize=8)
+    return save(fig, path)
+
+
+def plot_ranking(rank: pd.DataFrame, path: str | Path, title: str = "") -> Path:
+    """Grouped bars: the largest survivable impulse per imperfection and controller,
+    whiskers over seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    imps = list(dict.fromkeys(rank["imperfection"]))
+    ctrls = list(
+        dict.fromkeys(
+            rank["controller"] + rank["variant"].map(lambda v: "" if v == "default" else f" ({v})")
+        )
+    )
+    rank = rank.assign(
+        label=rank["controller"]
+        + rank["variant"].map(lambda v: "" if v == "default" else f" ({v})")
+    )
+    width = 0.8 / max(1, len(ctrls))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.3 * len(imps) + 2), 4.2))
+    for j, c in enumerate(ctrls):
+        sub = rank[rank["label"] == c].set_index("imperfection")
+        x = np.arange(len(imps)) + (j - (len(ctrls) - 1) / 2) * width
+        y = np.array([sub["max_impulse_Ns"].get(i, np.nan) for i in imps], float)
+        lo = y - np.array([sub["max_impulse_min_Ns"].get(i, np.nan) for i in imps], float)
+        hi = np.array([sub["max_impulse_max_Ns"].get(i, np.nan) for i in imps], float) - y
+        ax.bar(x, y, width, label=c, yerr=[lo, hi], capsize=2)
+    ax.set_xticks(np.arange(len(imps)), imps, rotation=20, ha="right", fontsize=8)
+    ax.set_ylabel("largest survivable impulse [N s]")
+    ax.set_title(title or "ranking under each imperfection")
+    ax.legend(fontsize=8)
+    return save(fig, path)

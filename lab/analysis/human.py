@@ -38,16 +38,15 @@ from __future__ import annotations
 
 import functools
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-ROOT = Path(__file__).resolve().parent.parent
-PAPER_FILE = ROOT / "data" / "paper.toml"
-EXAMPLE_CSV = ROOT / "data" / "human_example.csv"
+from lab.core.paper import DATA_DIR, paper_data
+
+EXAMPLE_CSV = DATA_DIR / "human_example.csv"
 
 FOOT_M = (-0.1, 0.1)  # [m] the paper's CoP interval (Section III)
 T_FINAL_S = 3.0  # [s] Fig. 10's time axis
@@ -67,13 +66,12 @@ EXAMPLE_SEED = 2007
 @functools.cache
 def table_ii() -> dict:
     """Table II, as transcribed in data/paper.toml."""
-    with open(PAPER_FILE, "rb") as f:
-        return tomllib.load(f)["table_II"]
+    return paper_data()["table_II"]
 
 
 def table_ii_model():
     """The Table II double pendulum."""
-    from lab.models import double_pendulum
+    from lab.core.models import double_pendulum
 
     t = table_ii()
     return double_pendulum(t["m1_kg"], t["m2_kg"], t["L1_m"], t["L2_m"], name="table_II")
@@ -99,8 +97,8 @@ def _default_pair():
 def simulate_push(force_N: float, duration_s: float, t_final: float = T_FINAL_S, dt=1e-4):
     """The Table II model and controller (built once) pushed by ``force_N`` for
     ``duration_s`` at the middle of the upper link from t = 0."""
-    from lab.disturbances import Push
-    from lab.simulate import simulate
+    from lab.core.disturbances import Push
+    from lab.sim.simulate import simulate
 
     model, ctrl = _default_pair()
     return simulate(model, ctrl, Push(force_N, duration_s), t_final=t_final, dt=dt)
@@ -414,35 +412,3 @@ def make_example_recording(
         f.write(header)
         df.to_csv(f, index=False, float_format="%.6f")
     return df
-
-
-# --- command line -------------------------------------------------------------------
-
-
-def _cli(args) -> int:
-    fit = compare_human(args.file, baseline=args.baseline, out=args.out)
-    print(f"recording {args.file}: {fit.recording.t.size} samples, channels "
-          f"{', '.join(fit.recording.channels)}")  # fmt: skip
-    print(f"  push     {fit.force_N:8.2f} +- {fit.force_se_N:.2f} N")
-    print(f"  duration {fit.duration_s:8.4f} +- {fit.duration_se_s:.4f} s")
-    print(f"  impulse  {fit.impulse_Ns:8.3f} +- {fit.impulse_se_Ns:.3f} N s "
-          f"(force-duration correlation {fit.correlation:+.4f})")  # fmt: skip
-    for n, v in fit.rms.items():
-        print(f"  fit error {n:<10} rms {v:.3g} (noise {fit.noise[n]:.3g})")
-    print(f"  reduced chi-square {fit.reduced_chi2:.3f}, {fit.n_simulations} simulations")
-    if args.out:
-        print(f"  plot: {args.out}")
-    return 0 if fit.success else 1
-
-
-def add_cli(subparsers) -> None:
-    """``balance-lab compare-human FILE.csv [--out PLOT.png] [--baseline]``."""
-    p = subparsers.add_parser(
-        "compare-human",
-        help="fit the push behind a recording (t_s, ankle_rad, hip_rad[, cop_m])",
-        description=compare_human.__doc__,
-    )
-    p.add_argument("file", help="CSV recording; the format is in lab/human.py")
-    p.add_argument("--out", default=None, help="write a plot of recording, fit and error here")
-    p.add_argument("--baseline", action="store_true", help="subtract the mean of rows with t_s < 0")
-    p.set_defaults(func=_cli)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from lab.params import ChainParams, check_positive, check_range
+from lab.core.params import ChainParams, check_positive, check_range
 
 VELOCITY_SOURCES = ("true", "finite_difference")
 

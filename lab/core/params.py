@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from lab.core.paper import paper_data
+
 G_MPS2 = 9.81  # [m/s^2] gravity, the value the paper uses below Eq. (5)
 
 
@@ -37,6 +39,11 @@ def check_range(name: str, value: float, lo: float, hi: float) -> float:
     if not math.isfinite(v) or not lo <= v <= hi:
         raise ValueError(f"{name} = {value!r} is not allowed: it must lie in [{lo}, {hi}]")
     return v
+
+
+# The stated limit on every joint above the ankle, shared by the recoverability bound,
+# its planner and the controllers that respect it (2.5x the 400 N m copr uses at most).
+HIP_TORQUE_LIMIT_NM = 1000.0  # [N m]
 
 
 @dataclass(frozen=True)
@@ -146,11 +153,13 @@ def double_pendulum_params(
 # 4.52x (femur) and 9.07x (torso) a uniform rod's m L^2 / 12 (read about the base
 # joint instead, 1.13x, 1.13x and 2.27x a rod's m L^2 / 3).  ``inertia='rod'``
 # selects uniform rods instead, so the effect of the reading can be measured.
-TABLE_III = (
-    ("tibia", 10.4024, 0.3810, 0.570853),
-    ("femur", 11.352, 0.3918, 0.656981),
-    ("torso", 36.24, 0.6320, 10.9458),
-)
+def _table_iii() -> tuple[tuple[str, float, float, float], ...]:
+    """(name, mass [kg], length [m], inertia [kg m^2]) per link, from data/paper.toml."""
+    t = paper_data()["table_III"]
+    return tuple(zip(t["links"], t["mass_kg"], t["length_m"], t["inertia_kgm2"], strict=True))
+
+
+TABLE_III = _table_iii()
 
 
 def planar_biped_params(inertia: str = "table", com_frac: float = 0.5) -> ChainParams:

@@ -13,8 +13,8 @@
                 |q_i| <= max_joint_rad, |sum q| <= pi/2     the simulator's failure thresholds
                 |tau_i| <= tau_max_i, i >= 1                the stated hip-torque limit
 
-The impulse jump is the simulator's (:mod:`lab.rollout`): ``v+ = M^-1 J_p^T (P, 0)``.
-By default the state constraints are :class:`lab.failure.FailureCriteria`'s thresholds
+The impulse jump is the simulator's (:mod:`lab.sim.rollout`): ``v+ = M^-1 J_p^T (P, 0)``.
+By default the state constraints are :class:`lab.core.failure.FailureCriteria`'s thresholds
 (foot, ``min_normal_N``, ``max_joint_rad``, torso above horizontal), so the bound and
 the controllers are judged by one rule.
 
@@ -78,7 +78,7 @@ on it mildly (240 intervals: 400 N m -> 26.03, 1000 -> 26.20, 2000 -> 26.27 N s)
 IPOPT finds a local optimum: the bound is the best recovery found, a lower estimate
 of the true supremum up to the discretization.
 
-Like :mod:`lab.models`, this is a builder: the NLP's symbols are created here.
+Like :mod:`lab.core.models`, this is a builder: the NLP's symbols are created here.
 """
 
 from __future__ import annotations
@@ -93,10 +93,22 @@ import casadi as ca
 import numpy as np
 import pandas as pd
 
-from lab.failure import FailureCriteria
-from lab.params import check_foot, check_positive
+from lab.core.failure import FailureCriteria
+from lab.core.params import HIP_TORQUE_LIMIT_NM, check_foot, check_positive
+from lab.trajopt.transcription import (
+    Discretization,
+    dense_check,
+    evaluate_polynomials,
+    hermite_from_samples,
+    impulse_velocity,
+    inverse_dynamics_numeric,
+    pack,
+    path_function,
+    poly,
+    unpack,
+    worst_dense_points,
+)
 
-HIP_TORQUE_LIMIT_NM = 1000.0  # [N m] default limit on every joint above the ankle
 DEFAULT_HORIZON_S = 3.0  # [s] long enough to come back to rest: e^(-w T) ~ 3e-4 for w = 2.7/s
 DEFAULT_INTERVALS = 240
 DEFAULT_DEGREE = 3
@@ -108,52 +120,6 @@ REFINE_ROUNDS = 3  # dense check: evenly spaced sub-intervals per interval
 # --------------------------------------------------------------------------------------
 # Discretization and result
 # --------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Discretization:
-    """The grid of :func:`recoverability_bound` (see the module docstring)."""
-
-    horizon_s: float
-    intervals: int
-    degree: int
-    points_per_interval: int
-
-    def __post_init__(self) -> None:
-        check_positive("horizon_s", self.horizon_s)
-        if int(self.intervals) < 2:
-            raise ValueError(f"intervals = {self.intervals!r} is not allowed: it must be >= 2")
-        if int(self.degree) < 3:
-            raise ValueError(
-                f"degree = {self.degree!r} is not allowed: it must be >= 3 (a C1 piecewise "
-                "polynomial needs at least cubics to have a free acceleration)"
-            )
-        if int(self.points_per_interval) < 2:
-            raise ValueError(
-                f"points_per_interval = {self.points_per_interval!r} is not allowed: it must "
-                "be >= 2 (both ends of each interval are constraint points)"
-            )
-
-    @property
-    def h_s(self) -> float:
-        """Mean interval length [s]."""
-        return self.horizon_s / self.intervals
-
-    @property
-    def knots_s(self) -> np.ndarray:
-        return np.linspace(0.0, self.horizon_s, self.intervals + 1)
-
-    @property
-    def nodes(self) -> np.ndarray:
-        """Chebyshev-Gauss-Lobatto points in [0, 1] where path constraints are imposed."""
-        m = self.points_per_interval
-        return 0.5 * (1.0 - np.cos(np.pi * np.arange(m) / (m - 1)))
-
-    def describe(self) -> str:
-        return (
-            f"C1 piecewise polynomials of degree {self.degree} on {self.intervals} intervals "
-            f"of {1e3 * self.h_s:.1f} ms over {self.horizon_s:g} s, torque from Eq. (1), path "
-            f"constraints at {self.points_per_interval} Chebyshev-Gauss-Lobatto points per "
-            "interval"
-        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -197,8 +163,8 @@ class BoundResult:
         """q, v, a, tau, f_tangent, f_normal, cop at times ``t`` (shape (len(t), ...))."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
         d = self.discretization
-        q, v, a = _evaluate_polynomials(self.knots, d, t)
-        out = _inverse_dynamics_numeric(self.model, q, v, a)
+        q, v, a = evaluate_polynomials(self.knots, d, t)
+        out = inverse_dynamics_numeric(self.model, q, v, a)
         return {"t": t, "q": q, "v": v, "a": a, **out}
 
     def to_frame(self) -> pd.DataFrame:
@@ -240,91 +206,6 @@ class BoundResult:
 # --------------------------------------------------------------------------------------
 # Polynomials and the pointwise physics (Eqs. 1, 3, 5)
 # --------------------------------------------------------------------------------------
-def _poly(Q0, V0, C, h, s):
-    """q, v, a of the interval polynomial ``q(s) = Q0 + h V0 s + sum_{j=2..p} C_j s^j``
-    at local time ``s`` in [0, 1] (``t = t_k + s h``; ``C`` lists ``C_2 .. C_p``), with
-    ``v = q' / h`` and ``a = q'' / h^2``.  Elementwise: numpy arrays or CasADi
-    expressions of broadcastable shapes alike; the one place this polynomial is written."""
-    p = len(C) + 1
-    q = Q0 + h * V0 * s + sum(C[j - 2] * s**j for j in range(2, p + 1))
-    v = V0 + sum(j * C[j - 2] * s ** (j - 1) for j in range(2, p + 1)) / h
-    a = sum(j * (j - 1) * C[j - 2] * s ** (j - 2) for j in range(2, p + 1)) / h**2
-    return q, v, a
-
-
-def _poly_eval(Q, V, C, h, s):
-    """q, v, a (len(s), nf) on one interval at local times ``s`` (array) for knots
-    ``Q, V`` (nf,) and coefficients ``C`` (p-1, nf), numpy: :func:`_poly`."""
-    s = np.asarray(s, dtype=float)[:, None]
-    return _poly(Q[None, :], V[None, :], [c[None, :] for c in C], h, s)
-
-
-def _hermite(Q, V, h, degree):
-    """Coefficients (N, degree - 1, nf) of the cubic Hermite interpolant of knots
-    ``Q, V`` (nf, N + 1), the higher ones zero: a smooth initial guess on the grid."""
-    dq = Q[:, 1:] - Q[:, :-1]
-    C = np.zeros((dq.shape[1], degree - 1, dq.shape[0]))
-    C[:, 0, :] = (3 * dq - h * (2 * V[:, :-1] + V[:, 1:])).T
-    C[:, 1, :] = (-2 * dq + h * (V[:, :-1] + V[:, 1:])).T
-    return C
-
-
-def _evaluate_polynomials(knots, d: Discretization, t):
-    """q, v, a (len(t), nq) of the optimal motion at absolute times ``t``."""
-    S = knots["S"]
-    tk, hk = knots["t"], knots["h"]
-    k = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, d.intervals - 1)
-    s = (t - tk[k]) / hk[k]
-    nf = S.shape[1]
-    q = np.zeros((len(t), nf))
-    v = np.zeros_like(q)
-    a = np.zeros_like(q)
-    for kk in np.unique(k):
-        sel = k == kk
-        qq, vv, aa = _poly_eval(
-            knots["Q"][:, kk], knots["V"][:, kk], knots["C"][kk], hk[kk], s[sel]
-        )
-        q[sel], v[sel], a[sel] = qq, vv, aa
-    return q @ S.T, v @ S.T, a @ S.T
-
-
-def _physics_function(model) -> ca.Function:
-    """(q, v, a) -> tau, f_tangent, f_normal: Eq. (1) solved for tau, and the ground
-    reaction m x_CM'', m (z_CM'' + g) of Eqs. (3) and (5)."""
-    n = model.nq
-    q, v, a = ca.SX.sym("q", n), ca.SX.sym("v", n), ca.SX.sym("a", n)
-    tau = ca.mtimes(model.fn.M(q), a) + model.fn.N(q, v)
-    _, _, Jx, Jz, dJx_v, dJz_v = model.fn.com(q, v)
-    m = model.total_mass_kg
-    fx = m * (ca.mtimes(Jx, a) + dJx_v)
-    fz = m * (ca.mtimes(Jz, a) + dJz_v + model.g)
-    return ca.Function(
-        "inverse_dynamics", [q, v, a], [tau, fx, fz], ["q", "v", "a"], ["tau", "f_t", "f_n"]
-    )
-
-
-def _inverse_dynamics_numeric(model, q, v, a) -> dict[str, np.ndarray]:
-    f = _physics_function(model).map(q.shape[0])
-    tau, fx, fz = f(q.T, v.T, a.T)
-    tau, fx, fz = np.array(tau).T, np.array(fx).ravel(), np.array(fz).ravel()
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cop = -tau[:, 0] / fz
-    return {"tau": tau, "f_tangent": fx, "f_normal": fz, "cop": cop}
-
-
-def impulse_velocity(model, disturbance_point=(-1, 0.5), free=None) -> np.ndarray:
-    """Joint rates after a unit horizontal impulse at ``disturbance_point`` from upright
-    rest, ``M^-1 J_p^T (1, 0)`` (as :mod:`lab.rollout` applies it).  With joints locked
-    (``free`` the indices of the others) the impulse acts on the locked chain:
-    ``S (S^T M S)^-1 S^T J_p^T (1, 0)`` with ``S`` selecting the free joints."""
-    link, at = disturbance_point
-    n = model.nq
-    q0 = np.zeros(n)
-    J = model.point(q0, link=link, at=at)["J"]
-    M = model.mass_matrix(q0)
-    S = np.eye(n)[:, list(range(n) if free is None else free)]
-    Mr = S.T @ M @ S
-    return S @ np.linalg.solve(Mr, S.T @ J[0, :])
 
 
 # --------------------------------------------------------------------------------------
@@ -459,7 +340,7 @@ def recoverability_bound(
     ranges = _joint_ranges(model, joint_range_rad, criteria)
     v_unit = impulse_velocity(model, (link, at), free)[free]
     mg = model.total_mass_kg * model.g
-    path_fn, lbg_pt, ubg_pt = _path_function(
+    path_fn, lbg_pt, ubg_pt = path_function(
         model, (lo_f, hi_f), friction, min_normal, limits, ranges, torso, mg
     )
     problem = _Problem(model, d, S, v_unit, path_fn, lbg_pt, ubg_pt, ipopt_options)
@@ -471,7 +352,7 @@ def recoverability_bound(
         wv, stats, lam = problem.solve(w0, extra, lam)
         iterations += int(stats.get("iter_count", 0))
         knots = problem.knots(wv)
-        worst = _worst_dense_points(path_fn, lbg_pt, ubg_pt, knots, d, check_per_interval)
+        worst = worst_dense_points(path_fn, lbg_pt, ubg_pt, knots, d, check_per_interval)
         bad = worst[worst[:, 2] > check_tol]
         if len(bad) == 0 or rounds >= refine_rounds or not stats["success"]:
             break
@@ -525,7 +406,7 @@ class _Problem:
         self.w = ca.vertcat(self.P, ca.vec(Qk), ca.vec(Vk), *[ca.vec(c) for c in self.Ck])
         self.Q0, self.V0 = Qk[:, :N], Vk[:, :N]
         # continuity of (q, v) at the knots, rest before the push, rest at T
-        q_end, v_end, _ = _poly(self.Q0, self.V0, self.Ck, h, 1.0)
+        q_end, v_end, _ = poly(self.Q0, self.V0, self.Ck, h, 1.0)
         self.g_eq = ca.vertcat(
             ca.vec(Qk[:, 1:] - q_end),
             ca.vec((Vk[:, 1:] - v_end) * h),  # scaled to radians, like the q rows
@@ -554,7 +435,7 @@ class _Problem:
         s = ca.repmat(ca.DM(np.asarray(s, dtype=float)).T, self.nf, 1)
         Q0, V0 = self.Q0[:, k], self.V0[:, k]
         C = [c[:, k] for c in self.Ck]
-        q, v, a = _poly(Q0, V0, C, h, s)
+        q, v, a = poly(Q0, V0, C, h, s)
         Sd = ca.DM(self.S)
         return ca.mtimes(Sd, q), ca.mtimes(Sd, v), ca.mtimes(Sd, a)
 
@@ -594,92 +475,11 @@ class _Problem:
 
     def knots(self, wv):
         d = self.d
-        knots = _unpack(wv, self.nf, d.intervals, d.degree)
+        knots = unpack(wv, self.nf, d.intervals, d.degree)
         knots["S"] = self.S
         knots["h"] = np.full(d.intervals, d.h_s)
         knots["t"] = np.linspace(0.0, d.horizon_s, d.intervals + 1)
         return knots
-
-
-def _worst_dense_points(path_fn, lbg, ubg, knots, d, per_interval):
-    """(interval, s, violation) of the worst of ``per_interval`` + 1 evenly spaced
-    points of each interval, violation = the largest scaled constraint excess."""
-    s = np.linspace(0.0, 1.0, per_interval + 1)
-    q, v, a = [], [], []
-    for k in range(d.intervals):
-        qq, vv, aa = _poly_eval(knots["Q"][:, k], knots["V"][:, k], knots["C"][k], d.h_s, s)
-        q.append(qq @ knots["S"].T)
-        v.append(vv @ knots["S"].T)
-        a.append(aa @ knots["S"].T)
-    q, v, a = np.vstack(q), np.vstack(v), np.vstack(a)
-    G = np.array(path_fn.map(q.shape[0])(q.T, v.T, a.T))  # (rows, points)
-    excess = np.maximum(lbg[:, None] - G, G - ubg[:, None]).max(axis=0)
-    excess = excess.reshape(d.intervals, per_interval + 1)
-    j = excess.argmax(axis=1)
-    return np.column_stack([np.arange(d.intervals), s[j], excess[np.arange(d.intervals), j]])
-
-
-def _path_function(model, foot, friction, min_normal, limits, ranges, torso, mg):
-    """One constraint point: (q, v, a) -> scaled constraint rows, with their bounds."""
-    n = model.nq
-    q, v, a = ca.SX.sym("q", n), ca.SX.sym("v", n), ca.SX.sym("a", n)
-    tau, fx, fz = _physics_function(model)(q, v, a)
-    lo, hi = foot
-    rows, lb, ub = [], [], []
-
-    def add(expr, lower, upper):
-        rows.append(expr)
-        lb.append(lower)
-        ub.append(upper)
-
-    # Eq. (5), multiplied out: lo F <= -tau_0 <= hi F (in units of the weight m g).
-    add((-tau[0] - hi * fz) / mg, -np.inf, 0.0)
-    add((lo * fz + tau[0]) / mg, -np.inf, 0.0)
-    add((fz - min_normal) / mg, 0.0, np.inf)
-    if friction is not None:
-        add((fx - friction * fz) / mg, -np.inf, 0.0)
-        add((-fx - friction * fz) / mg, -np.inf, 0.0)
-    for i, lim in enumerate(limits):
-        if lim is not None:
-            add(tau[i] / lim, -1.0, 1.0)
-    for i, (rlo, rhi) in enumerate(ranges):
-        add(q[i], rlo, rhi)
-    if torso:
-        add(ca.sum1(q), -math.pi / 2, math.pi / 2)
-    fn = ca.Function("path", [q, v, a], [ca.vertcat(*rows)], ["q", "v", "a"], ["g"])
-    return fn, np.array(lb), np.array(ub)
-
-
-def _unpack(wv, nf, N_int, p, start=1):
-    """Knot angles Q, rates V and inner coefficients C from the decision vector (the
-    bound's starts after its impulse variable, ``start=1``; a plan's at 0)."""
-    i = start
-    Q = wv[i : i + nf * (N_int + 1)].reshape(N_int + 1, nf).T
-    i += nf * (N_int + 1)
-    V = wv[i : i + nf * (N_int + 1)].reshape(N_int + 1, nf).T
-    i += nf * (N_int + 1)
-    C = np.zeros((N_int, p - 1, nf))
-    for j in range(p - 1):
-        C[:, j, :] = wv[i : i + nf * N_int].reshape(N_int, nf)
-        i += nf * N_int
-    return {"Q": Q, "V": V, "C": C}
-
-
-def _pack(P, Q, V, C):
-    """Inverse of :func:`_unpack` (column-major ``vec`` of CasADi); ``P = None`` leaves
-    out the impulse (the recovery planner's variables)."""
-    parts = ([] if P is None else [np.array([P])]) + [Q.T.ravel(), V.T.ravel()]
-    parts += [C[:, j, :].ravel() for j in range(C.shape[1])]
-    return np.concatenate(parts)
-
-
-def _hermite_from_samples(t, q, v, d: Discretization, free):
-    """Knots and degree-p coefficients (cubic Hermite part, the rest zero) fitting a
-    sampled motion ``q, v`` (len(t), nq) at the knots."""
-    tk = d.knots_s
-    Q = np.stack([np.interp(tk, t, q[:, i]) for i in free])
-    V = np.stack([np.interp(tk, t, v[:, i]) for i in free])
-    return Q, V, _hermite(Q, V, d.h_s, d.degree)
 
 
 def _initial_guess(model, d, free, warm_start, impulse_Ns, v_unit):
@@ -688,73 +488,24 @@ def _initial_guess(model, d, free, warm_start, impulse_Ns, v_unit):
         t = np.linspace(0.0, d.horizon_s, 20 * d.intervals + 1)
         t_old = np.clip(t, 0.0, warm_start.discretization.horizon_s)
         st = warm_start.state_at(t_old)
-        Q, V, C = _hermite_from_samples(t, st["q"], st["v"], d, free)
-        return _pack(warm_start.impulse_Ns, Q, V, C)
+        Q, V, C = hermite_from_samples(t, st["q"], st["v"], d, free)
+        return pack(warm_start.impulse_Ns, Q, V, C)
     if warm_start is None:
         Q = np.zeros((nf, d.intervals + 1))
         V = np.zeros_like(Q)
         V[:, 0] = v_unit * impulse_Ns
-        return _pack(impulse_Ns, Q, V, np.zeros((d.intervals, d.degree - 1, nf)))
+        return pack(impulse_Ns, Q, V, np.zeros((d.intervals, d.degree - 1, nf)))
     import controllers  # the bound does not need controllers otherwise
-    from lab.disturbances import Impulse
-    from lab.simulate import simulate
+    from lab.core.disturbances import Impulse
+    from lab.sim.simulate import simulate
 
     dt = 1e-4  # [s] the simulator's default step
     t_final = math.ceil(d.horizon_s / 1e-3) * 1e-3
     ctrl = controllers.make(str(warm_start), model)
     tr = simulate(model, ctrl, Impulse(impulse_Ns), t_final=t_final, dt=dt)
-    Q, V, C = _hermite_from_samples(tr.t, tr.q, tr.v, d, free)
+    Q, V, C = hermite_from_samples(tr.t, tr.q, tr.v, d, free)
     V[:, 0] = v_unit * impulse_Ns  # the NLP's own impulse map (it equals the simulator's)
-    return _pack(impulse_Ns, Q, V, C)
-
-
-def dense_check(model, knots, d: Discretization, foot, limits, per_interval: int) -> dict:
-    """The optimal trajectory at ``per_interval`` + 1 evenly spaced points of every
-    interval (both ends, so both one-sided limits at each knot), and the extremes of
-    the path constraints there."""
-    s = np.linspace(0.0, 1.0, per_interval + 1)
-    rows = {k: [] for k in ("t", "q", "v", "a")}
-    for k in range(d.intervals):
-        h = knots["h"][k]
-        q, v, a = _poly_eval(knots["Q"][:, k], knots["V"][:, k], knots["C"][k], h, s)
-        rows["t"].append(knots["t"][k] + s * h)
-        rows["q"].append(q @ knots["S"].T)
-        rows["v"].append(v @ knots["S"].T)
-        rows["a"].append(a @ knots["S"].T)
-    t = np.concatenate(rows["t"])
-    q, v, a = (np.vstack(rows[k]) for k in ("q", "v", "a"))
-    phys = _inverse_dynamics_numeric(model, q, v, a)
-    lo, hi = foot
-    fz, fx, tau = phys["f_normal"], phys["f_tangent"], phys["tau"]
-    # The CoP's distance outside the foot [m], where the CoP is defined: F_normal above
-    # 1 % of the weight (on free-fall arcs, F_normal = 0 and the CoP is 0 / 0; there the
-    # moment rows of the NLP, in units of m g, are what is checked).
-    viol = np.maximum(np.maximum(-tau[:, 0] - hi * fz, lo * fz + tau[:, 0]), 0.0)
-    loaded = fz > 0.01 * model.total_mass_kg * model.g
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cop_viol = np.where(loaded, viol / fz, 0.0)
-        ratio = np.abs(fx) / fz
-    torque_ratio = max(
-        [np.abs(tau[:, i]).max() / lim for i, lim in enumerate(limits) if lim is not None],
-        default=0.0,
-    )
-    # Output arrays: drop each interval's right end (it duplicates the next knot), keep T.
-    keep = np.ones(len(t), dtype=bool)
-    keep[per_interval :: per_interval + 1] = False
-    keep[-1] = True
-    return {
-        "t": t[keep],
-        "q": q[keep],
-        "v": v[keep],
-        "tau": tau[keep],
-        "cop": phys["cop"][keep],
-        "f_normal": fz[keep],
-        "f_tangent": fx[keep],
-        "friction_needed": float(np.max(np.where(fz > 0, ratio, np.inf))),
-        "min_normal_N": float(fz.min()),
-        "max_cop_violation_m": float(cop_viol.max()),
-        "max_torque_ratio": float(torque_ratio),
-    }
+    return pack(impulse_Ns, Q, V, C)
 
 
 # --------------------------------------------------------------------------------------
@@ -794,106 +545,3 @@ class TorqueReplay:
         k = int(round(t / self.period_s))
         u = self._tau[k] if k < len(self._tau) else np.zeros(self.model.nu)
         return Command(u=u.copy(), info={})
-
-
-# --------------------------------------------------------------------------------------
-# CLI
-# --------------------------------------------------------------------------------------
-def _model_by_name(name: str):
-    from lab.models import double_pendulum
-
-    if name == "fig4":
-        return double_pendulum()
-    if name == "table2":
-        return double_pendulum(m1=25.0, m2=45.0, L1=0.9, L2=0.5, name="table2")
-    raise ValueError(f"--model {name!r} is not allowed: choose fig4 or table2")
-
-
-def _cli(args) -> int:
-    model = _model_by_name(args.model)
-    limit = None if args.hip_limit <= 0 else args.hip_limit
-    kw = dict(
-        foot=tuple(args.foot),
-        friction=args.friction,
-        torque_limit_Nm=limit,
-        hip_locked=args.hip_locked,
-        horizon_s=args.horizon,
-        degree=args.degree,
-    )
-    if args.hip_range is not None:
-        kw["joint_range_rad"] = [None, (-args.hip_range, args.hip_range)]
-    grids = [args.intervals] if not args.refine else [args.intervals * 2**i for i in range(4)]
-    res = None
-    for n in grids:
-        res = recoverability_bound(
-            model, intervals=n, warm_start=res if res is not None else "copr", **kw
-        )
-        if args.refine:
-            print(
-                f"intervals {n:4d}  degree {args.degree}  bound {res.impulse_Ns:8.3f} N s  "
-                f"({res.wall_time_s:.1f} s, {res.status})"
-            )
-    print(res.summary())
-    if args.hip_locked:
-        from lab.bound_analytic import RigidPendulum
-
-        rp = RigidPendulum.from_model(model)
-        d = args.foot[1]
-        print(
-            f"analytic (rigid pendulum): linearized {rp.linear_impulse(d):.3f} N s, "
-            f"linearized over {args.horizon:g} s {rp.linear_impulse(d, args.horizon):.3f} N s, "
-            f"exact nonlinear {rp.nonlinear_impulse(d):.3f} N s"
-        )
-    print(f"{res.impulse_Ns:.3f}")
-    return 0 if res.success else 1
-
-
-def add_cli(subparsers) -> None:
-    """Add ``balance-lab bound`` to an argparse ``subparsers``."""
-    p = subparsers.add_parser(
-        "bound",
-        help="the largest impulse any controller could recover from (one NLP, IPOPT)",
-        description=(
-            "Solve the recoverability bound (lab.bound). The last line printed is the bound in N s."
-        ),
-    )
-    p.add_argument("--model", default="fig4", choices=["fig4", "table2"])
-    p.add_argument(
-        "--friction",
-        type=float,
-        default=None,
-        metavar="MU",
-        help="Coulomb friction coefficient (default: unlimited)",
-    )
-    p.add_argument(
-        "--foot",
-        type=float,
-        nargs=2,
-        default=(-0.1, 0.1),
-        metavar=("LO", "HI"),
-        help="foot extent [m] about the ankle (default -0.1 0.1)",
-    )
-    p.add_argument(
-        "--hip-limit",
-        type=float,
-        default=HIP_TORQUE_LIMIT_NM,
-        metavar="NM",
-        help=f"hip torque limit [N m] (default {HIP_TORQUE_LIMIT_NM:g}; <= 0: none)",
-    )
-    p.add_argument(
-        "--hip-range",
-        type=float,
-        default=None,
-        metavar="RAD",
-        help="hip angle range +-RAD (default: the failure criteria's pi/2)",
-    )
-    p.add_argument("--hip-locked", action="store_true", help="weld the hip at zero")
-    p.add_argument("--horizon", type=float, default=DEFAULT_HORIZON_S, metavar="S")
-    p.add_argument("--intervals", type=int, default=DEFAULT_INTERVALS, metavar="N")
-    p.add_argument("--degree", type=int, default=DEFAULT_DEGREE, metavar="P")
-    p.add_argument(
-        "--refine",
-        action="store_true",
-        help="also solve on 2x, 4x, 8x the intervals and print the table",
-    )
-    p.set_defaults(func=_cli)

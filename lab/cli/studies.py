@@ -1,49 +1,17 @@
-"""The ``balance-lab`` command (also ``python -m lab``).
-
-    balance-lab run [STUDY ...]          the declared studies (default: every paper-*)
-    balance-lab list                     studies and controllers
-    balance-lab max-impulse CONTROLLER   one controller's largest survivable impulse
-    balance-lab bench                    benchmarks
-
-More subcommands come from the modules in :data:`CLI_MODULES`, each exposing
-``add_cli(subparsers)``: adding a subcommand is adding one line there.
-"""
+"""``balance-lab run``, ``list`` and ``max-impulse``: the declared studies."""
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import math
-import os
 import sys
-import tomllib
 
-# Modules that add their own subcommands through ``add_cli(subparsers)``.  A module
-# that does not exist (yet) is skipped; one that fails to import is skipped with a
-# warning, so that it cannot take the other subcommands down with it.
-CLI_MODULES: tuple[str, ...] = (
-    "lab.bound",  # balance-lab bound
-    "lab.human",  # balance-lab compare-human
-    "lab.animate",  # balance-lab animate
-)
-
-MODEL_ALIASES = {
-    "fig4": ("double_pendulum", {}),
-    "table2": ("double_pendulum", {"m1": 25.0, "m2": 45.0, "L1": 0.9, "L2": 0.5}),
-    "biped": ("planar_biped", {}),
-}
-
-
-def _bench(args) -> int:
-    from lab import bench
-
-    bench.main(repeats=args.repeats)
-    return 0
+from lab.core.models import parse_assignments, parse_model
 
 
 def _list(args) -> int:
     import controllers
-    from lab import study as S
+    from lab.engine import study as S
 
     print("studies:")
     names = S.available()
@@ -67,12 +35,12 @@ def _list(args) -> int:
     return 0
 
 
-def _print_table(df, stream=sys.stdout) -> None:
+def _print_table(df, stream=None) -> None:
     from tabulate import tabulate
 
     print(
         tabulate(df, headers="keys", tablefmt="simple", showindex=False, floatfmt=".4g"),
-        file=stream,
+        file=stream or sys.stdout,
     )
 
 
@@ -91,7 +59,7 @@ def _run_python_study(name: str, out: str) -> None:
 
     import pandas as pd
 
-    from lab import export
+    from lab.reports import export
 
     mod = importlib.import_module(PY_STUDIES[name])
     res = mod.run(name)
@@ -107,8 +75,9 @@ def _run_python_study(name: str, out: str) -> None:
 
 
 def _run(args) -> int:
-    from lab import export, runner
-    from lab import study as S
+    from lab import run
+    from lab.engine import study as S
+    from lab.reports import export
 
     names = args.studies or [n for n in S.available() if n.startswith("paper-")] + sorted(
         PY_STUDIES
@@ -131,7 +100,7 @@ def _run(args) -> int:
         return 2 if errors or not py_names else 0
     if errors and not args.quiet:
         print(f"running the other {len(studies)} studies", file=sys.stderr)
-    tables, stats = runner.run_studies(
+    tables, stats = run.run_studies(
         studies,
         out=args.out,
         jobs=args.jobs,
@@ -159,36 +128,9 @@ def _run(args) -> int:
     return 2 if errors else 0
 
 
-def parse_value(text: str):
-    """A command-line value read as TOML (numbers, lists, booleans), else a string."""
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
-
-
-def parse_assignments(items, what: str) -> dict:
-    out = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"{what} {item!r} is not allowed: write NAME=VALUE")
-        out[key.strip()] = parse_value(value.strip())
-    return out
-
-
-def parse_model(text: str) -> tuple[str, dict]:
-    """``fig4``, ``table2``, ``biped``, or ``BUILDER[:k=v,...]``."""
-    name, _, rest = text.partition(":")
-    builder, params = MODEL_ALIASES.get(name, (name, {}))
-    params = dict(params)
-    params.update(parse_assignments([p for p in rest.split(",") if p], "--model parameter"))
-    return builder, params
-
-
 def _max_impulse(args) -> int:
-    from lab import runner
-    from lab import study as S
+    from lab.engine import runner
+    from lab.engine import study as S
 
     builder, model_params = parse_model(args.model)
     data = {
@@ -218,7 +160,6 @@ def _max_impulse(args) -> int:
         jobs=args.jobs,
         scheduler=args.scheduler,
         progress=not args.quiet,
-        write=False,
     )
     row = tables[st.name].iloc[0]
     if not args.quiet:
@@ -258,37 +199,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def add_extension_commands(sub, modules=CLI_MODULES) -> list[str]:
-    """Let each module in ``modules`` add its subcommands; return those that did."""
-    added = []
-    for name in modules:
-        try:
-            mod = importlib.import_module(name)
-        except ModuleNotFoundError as err:
-            if err.name == name:
-                continue  # not written yet
-            print(f"balance-lab: warning: {name} skipped: {err}", file=sys.stderr)
-            continue
-        except Exception as err:  # noqa: BLE001 - another module's bug must not stop the CLI
-            print(
-                f"balance-lab: warning: {name} skipped: {type(err).__name__}: {err}",
-                file=sys.stderr,
-            )
-            continue
-        if hasattr(mod, "add_cli"):
-            mod.add_cli(sub)
-            added.append(name)
-    return added
-
-
-def build_parser(modules=CLI_MODULES) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="balance-lab",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    sub = p.add_subparsers(dest="command", required=True)
-
+def add_cli(sub) -> None:
     run = sub.add_parser(
         "run",
         help="run declared studies (default: every paper-* study)",
@@ -341,26 +252,3 @@ def build_parser(modules=CLI_MODULES) -> argparse.ArgumentParser:
 
     ls = sub.add_parser("list", help="list studies and controllers")
     ls.set_defaults(func=_list)
-
-    b = sub.add_parser("bench", help="benchmarks: medians and spread, alternatives side by side")
-    b.add_argument("--repeats", type=int, default=7)
-    b.set_defaults(func=_bench)
-
-    add_extension_commands(sub, modules)
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except ValueError as err:
-        print(f"balance-lab: error: {err}", file=sys.stderr)
-        return 2
-    except BrokenPipeError:  # `balance-lab list | head`: the reader left, say nothing
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

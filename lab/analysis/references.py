@@ -1,4 +1,4 @@
-"""Analytic references for the recoverability bound (:mod:`lab.bound`).
+"""Analytic references for the recoverability bound (:mod:`lab.analysis.bound`).
 
 Two closed forms, for a body that rocks about the ankle as one rigid pendulum (the
 ankle strategy only, no hip):
@@ -48,7 +48,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lab.params import check_positive
+from lab.core.params import check_positive
 
 
 def lip_capture_impulse(mass_kg: float, com_height_m: float, foot_front_m: float, g=9.81):

@@ -180,9 +180,9 @@ def fig7(path, fps=20.0, speed=0.5, t_end=3.0) -> Path | None:
     """Fig. 7: clqr (light green) and copr (dark blue), 17 N s, side by side.  Returns
     None, with a message, when ``clqr`` is not registered."""
     import controllers
-    from lab.disturbances import Impulse
-    from lab.models import double_pendulum
-    from lab.simulate import simulate
+    from lab.core.disturbances import Impulse
+    from lab.core.models import double_pendulum
+    from lab.sim.simulate import simulate
 
     if "clqr" not in controllers.available():
         print("animate fig7: controller 'clqr' is not registered; Fig. 7 skipped")
@@ -202,9 +202,9 @@ def fig7(path, fps=20.0, speed=0.5, t_end=3.0) -> Path | None:
 def fig8(path, fps=20.0, speed=0.5, t_end=3.0) -> Path:
     """Fig. 8: the CoP regulator, 23 N s."""
     import controllers
-    from lab.disturbances import Impulse
-    from lab.models import double_pendulum
-    from lab.simulate import simulate
+    from lab.core.disturbances import Impulse
+    from lab.core.models import double_pendulum
+    from lab.sim.simulate import simulate
 
     model = double_pendulum()
     ft = frame_times(t_end, fps, speed)
@@ -240,16 +240,16 @@ def fig15(path, fps=20.0, speed=0.5, t_end=3.0, study="paper-fig15") -> Path:
 def animate_study(name_or_path, path, fps=20.0, speed=0.5, t_end=None) -> Path:
     """A declared grid study: one panel per controller at its first disturbance."""
     import controllers
-    from lab import study as S
-    from lab.models import build_model
-    from lab.simulate import simulate
+    from lab.core.models import build_model
+    from lab.engine import study as S
+    from lab.sim.simulate import simulate
 
     st = S.load(name_or_path)
     if st.kind != "grid":
         raise ValueError(
             f"study {st.name!r} is a search study; animate needs a grid study (fixed pushes)"
         )
-    from lab.disturbances import Impulse, Push
+    from lab.core.disturbances import Impulse, Push
 
     d = st.disturbance
     if d.kind == "impulse":
@@ -286,26 +286,3 @@ def animate(target: str, out_dir=OUT_DIR, fps=20.0, speed=0.5, t_end=3.0) -> Pat
         study = "paper-fig15" if key == "fig15" else "paper-fig13-14"
         return fig15(path, fps, speed, t_end, study=study)
     return animate_study(target, path, fps, speed, t_end)
-
-
-def _cli(args) -> int:
-    path = animate(args.target, args.out, args.fps, args.speed, args.t_end)
-    if path is None:
-        return 1
-    print(f"wrote {path}")
-    return 0
-
-
-def add_cli(subparsers) -> None:
-    """``balance-lab animate STUDY|FIGURE [--out DIR] [--fps N] [--speed X] [--t-end S]``."""
-    p = subparsers.add_parser(
-        "animate",
-        help="stick-figure GIF of a figure (fig7, fig8, fig13-14, fig15) or a grid study",
-        description=__doc__,
-    )
-    p.add_argument("target", help=f"one of {', '.join(FIGURES)}, or a study name or .toml path")
-    p.add_argument("--out", default=str(OUT_DIR), help="output folder [results/animations]")
-    p.add_argument("--fps", type=float, default=20.0, help="GIF frames per second [20]")
-    p.add_argument("--speed", type=float, default=0.5, help="simulated s per GIF s [0.5]")
-    p.add_argument("--t-end", type=float, default=3.0, help="simulated time shown [3 s]")
-    p.set_defaults(func=_cli)

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from lab.params import check_foot, check_positive
+from lab.core.params import check_foot, check_positive
 
 FAILURES = ("cop", "lift", "fall", "slip")
 

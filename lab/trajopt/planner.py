@@ -1,6 +1,6 @@
-"""Recovery planning: the bound's NLP (:mod:`lab.bound`) turned around, for a controller.
+"""Recovery planning: the bound's NLP (:mod:`lab.analysis.bound`) turned around, for a controller.
 
-:mod:`lab.bound` asks for the largest push from which some torque history returns to
+:mod:`lab.analysis.bound` asks for the largest push from which some torque history returns to
 rest.  :class:`RecoveryPlanner` asks, for the state the robot is in now, for the
 least-effort torque history that returns it to upright rest within ``horizon_s`` with
 margins on every constraint the bound rides on, so that feedback around the plan has
@@ -17,7 +17,7 @@ room to act::
                 |tau_j| <= tau_max_j, j >= 1
 
 on the same grid (C1 piecewise polynomials of degree p, torque from Eq. (1), path
-constraints at Chebyshev-Gauss-Lobatto points; see :mod:`lab.bound`).  The NLP is
+constraints at Chebyshev-Gauss-Lobatto points; see :mod:`lab.analysis.bound`).  The NLP is
 built once with the current state as its parameter, so a replan only changes that
 parameter and the warm start (the cvxpygen pattern: build once, set values after).
 """
@@ -30,9 +30,17 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from lab.bound import _hermite, _pack, _path_function, _physics_function, _poly, _poly_eval, _unpack
-from lab.failure import FailureCriteria
-from lab.params import check_positive
+from lab.core.failure import FailureCriteria
+from lab.core.params import HIP_TORQUE_LIMIT_NM, check_positive
+from lab.trajopt.transcription import (
+    hermite,
+    pack,
+    path_function,
+    physics_function,
+    poly,
+    poly_eval,
+    unpack,
+)
 
 
 @dataclass(frozen=True, eq=False)
@@ -64,7 +72,7 @@ class RecoveryPlan:
         q, v, a = (np.zeros((len(t), nq)) for _ in range(3))
         for kk in np.unique(k):
             sel = k == kk
-            q[sel], v[sel], a[sel] = _poly_eval(self.Q[:, kk], self.V[:, kk], self.C[kk], h, s[sel])
+            q[sel], v[sel], a[sel] = poly_eval(self.Q[:, kk], self.V[:, kk], self.C[kk], h, s[sel])
         return q, v, a
 
 
@@ -82,7 +90,7 @@ class RecoveryPlanner:
         foot_margin_m: float = 0.01,
         normal_margin: float = 0.1,
         joint_margin_rad: float = 0.05,
-        torque_limit_Nm: float = 1000.0,
+        torque_limit_Nm: float = HIP_TORQUE_LIMIT_NM,
         state_weight: float = 1.0,
         criteria: FailureCriteria | None = None,
         ipopt_options: dict | None = None,
@@ -108,7 +116,7 @@ class RecoveryPlanner:
         limits = [None] + [lim] * (n - 1)
         edge = criteria.max_joint_rad - joint_margin_rad
         ranges = [(-edge, edge)] * n
-        path_fn, lbg_pt, ubg_pt = _path_function(
+        path_fn, lbg_pt, ubg_pt = path_function(
             model,
             (lo + foot_margin_m, hi - foot_margin_m),
             None,
@@ -128,7 +136,7 @@ class RecoveryPlanner:
         Ck = [ca.MX.sym(f"C{j}", n, N) for j in range(2, p + 1)]
         w = ca.vertcat(ca.vec(Qk), ca.vec(Vk), *[ca.vec(c) for c in Ck])
         Q0, V0 = Qk[:, :N], Vk[:, :N]
-        q_end, v_end, _ = _poly(Q0, V0, Ck, h, 1.0)
+        q_end, v_end, _ = poly(Q0, V0, Ck, h, 1.0)
         g_eq = ca.vertcat(
             ca.vec(Qk[:, 1:] - q_end),
             ca.vec((Vk[:, 1:] - v_end) * h),
@@ -137,11 +145,11 @@ class RecoveryPlanner:
             Qk[:, N],
             Vk[:, N] * h,
         )
-        phys = _physics_function(model).map(N)
+        phys = physics_function(model).map(N)
         scale = ca.DM([mg * max(-lo, hi)] + [lim] * (n - 1))
         g_path, effort = [], 0
         for s, wt in zip(nodes, weights):
-            q, v, a = _poly(Q0, V0, Ck, h, s)
+            q, v, a = poly(Q0, V0, Ck, h, s)
             g_path.append(ca.vec(path_fn.map(N)(q, v, a)))
             tau = phys(q, v, a)[0]
             effort = effort + wt * h * ca.sumsqr(tau / ca.repmat(scale, 1, N))
@@ -177,7 +185,7 @@ class RecoveryPlanner:
             V = np.outer(x0[n:], r)
         Q[:, 0], V[:, 0] = x0[:n], x0[n:]
         Q[:, -1], V[:, -1] = 0.0, 0.0
-        return _pack(None, Q, V, _hermite(Q, V, h, p))
+        return pack(None, Q, V, hermite(Q, V, h, p))
 
     def plan(
         self, t0: float, x0, previous: RecoveryPlan | None = None, horizon_s: float | None = None
@@ -196,7 +204,7 @@ class RecoveryPlanner:
         stats = self._solver.stats()
         wv = np.array(sol["x"]).ravel()
         n, N, p = self._n, self._N, self._p
-        knots = _unpack(wv, n, N, p, start=0)
+        knots = unpack(wv, n, N, p, start=0)
         Q, V, C = knots["Q"], knots["V"], knots["C"]
         return RecoveryPlan(
             t0_s=float(t0),
@@ -213,7 +221,7 @@ class RecoveryPlanner:
 def plan_torque(model, plan: RecoveryPlan, t) -> np.ndarray:
     """The plan's torque (Eq. 1 along the plan) at times ``t``, (len(t), nq)."""
     q, v, a = plan.state_at(t)
-    tau = _physics_function(model).map(q.shape[0])(q.T, v.T, a.T)[0]
+    tau = physics_function(model).map(q.shape[0])(q.T, v.T, a.T)[0]
     return np.array(tau).T
 
 

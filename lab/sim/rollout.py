@@ -7,7 +7,7 @@ through per-step inputs: ``fx`` (horizontal force on each channel, [N]) and ``p`
 A channel is a point ``at`` on a link selected by the one-hot column ``W``.  Many steps
 are chained with ``Function.mapaccum`` into one Function.
 
-Like :mod:`lab.models`, this is a builder: symbols are created here and nowhere else.
+Like :mod:`lab.core.models`, this is a builder: symbols are created here and nowhere else.
 Compiled rollouts are cached per controller, so a sweep compiles each once.
 """
 
@@ -291,7 +291,7 @@ def mapped(fn, n: int, owner, key):
 
 
 def measured(model, controller, dt: float, n_ch: int, lagged: bool):
-    """(step, outputs, info_names) for the imperfect path (:mod:`lab.imperfections`).
+    """(step, outputs, info_names) for the imperfect path (:mod:`lab.sim.imperfections`).
 
     The state is ``[q; v; z; tau_a]``: the plant, the controller's own state (continuous
     controllers) and, when ``lagged``, the actuator's torque.  The controller sees the
@@ -365,7 +365,7 @@ def measured_chunk(step, nx: int, n_ch: int, k: int, owner, key):
 def measured_samples(model, controller, dt, n_ch, n_sub, k, n_delay, fd, lagged, period_s):
     """The imperfect path of a continuous controller as one Function per control
     sample, to be chained with ``mapaccum``: the delay line, the noise and the
-    finite-difference rates of :class:`lab.imperfections.Measurement`, compiled.
+    finite-difference rates of :class:`lab.sim.imperfections.Measurement`, compiled.
 
     ``sample(aug, noise, act, fx, p, W, at) -> aug_next, X, monitor, y`` with
     ``aug = [x; z; tau_a; delay line (n_delay states); previous measured q]``; ``fx``

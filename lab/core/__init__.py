@@ -1,0 +1,3 @@
+"""The physics core: parameters, the paper's data (one reader), model builders and their
+registry, disturbances, failure criteria. Imports nothing else of the lab.
+"""

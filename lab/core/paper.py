@@ -1,0 +1,37 @@
+"""The paper's published parameters and numbers (``data/paper.toml``): the one reader.
+
+Every table, test and default that quotes the paper reads it through
+:func:`paper_data`; nothing else opens the file.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import math
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]  # the source tree: lab/core/paper.py -> ./
+DATA_DIR = ROOT / "data"
+PAPER_FILE = DATA_DIR / "paper.toml"
+
+
+@functools.cache
+def _read(path: str) -> dict:
+    with open(path, "rb") as f:
+        return tomllib.load(f)
+
+
+def paper_data(path: str | Path = PAPER_FILE) -> dict:
+    """``data/paper.toml`` as a dict (a fresh copy: callers may change it)."""
+    return copy.deepcopy(_read(str(path)))
+
+
+def paper_max_impulse(key: str | None, data: dict | None = None) -> tuple[float, str]:
+    """(the paper's largest survivable impulse [N s] or NaN, a note saying where from)."""
+    data = paper_data() if data is None else data
+    entry = data.get("max_impulse", {}).get(key or "", None)
+    if entry is None:
+        return math.nan, "not in the paper"
+    return float(entry.get("value_Ns", math.nan)), str(entry.get("note", ""))

@@ -1,0 +1,79 @@
+"""Executors: where cases run (this process, a process pool, a Dask cluster)."""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import os
+import sys
+
+# --- executors ---------------------------------------------------------------------
+
+
+class SerialExecutor(cf.Executor):
+    """Runs each call at ``submit`` in this process (``--jobs 1``)."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        fut: cf.Future = cf.Future()
+        try:
+            fut.set_result(fn(*args, **kwargs))
+        except BaseException as err:  # noqa: BLE001
+            fut.set_exception(err)
+        return fut
+
+
+def default_jobs() -> int:
+    return os.cpu_count() or 1
+
+
+@contextlib.contextmanager
+def make_executor(jobs: int | None = None, scheduler: str | None = None):
+    """Yield ``(executor, description, window)``: a Dask cluster's executor if
+    ``scheduler`` is given, else in-process for ``jobs == 1``, else a process pool of
+    ``jobs`` workers (default: the number of cores).  ``window`` is how many cases the
+    driver keeps submitted at once (see :class:`_Driver`)."""
+    if scheduler:
+        try:
+            from dask.distributed import Client
+        except ImportError:
+            raise ValueError(
+                "--scheduler needs dask.distributed, which is not installed: "
+                "pip install 'balance-lab[distributed]'"
+            ) from None
+        client = Client(scheduler)
+        try:
+            threads = client.nthreads()  # {worker address: threads}
+            label = f"dask.distributed at {scheduler} ({len(threads)} workers)"
+            yield client.get_executor(pure=False), label, max(4, 2 * sum(threads.values()))
+        finally:
+            client.close()
+        return
+    jobs = default_jobs() if jobs is None else int(jobs)
+    if jobs < 1:
+        raise ValueError(f"jobs = {jobs!r} is not allowed: it must be >= 1")
+    if jobs == 1:
+        yield SerialExecutor(), "in-process (jobs = 1)", 1
+        return
+    method, ctx = _mp_context()
+    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
+        # Start every worker now, before the driver starts any thread (progress bar).
+        for f in [ex.submit(_ready) for _ in range(jobs)]:
+            f.result()
+        yield ex, f"process pool ({jobs} workers, {method})", jobs + 1
+
+
+def _ready() -> int:
+    return os.getpid()
+
+
+def _mp_context():
+    """Worker processes by ``fork`` where the platform has it (Linux): the workers
+    inherit the imported lab, and a script calling :func:`run_study` needs no
+    ``if __name__ == "__main__"`` guard.  Elsewhere ``spawn`` (macOS, Windows), where
+    a script needs that guard, as with any process pool.  No worker touches the
+    parent's SQLite connection (only the driver writes the store)."""
+    import multiprocessing
+
+    if "fork" in multiprocessing.get_all_start_methods() and sys.platform != "darwin":
+        return "fork", multiprocessing.get_context("fork")
+    return "spawn", multiprocessing.get_context("spawn")

@@ -1,0 +1,108 @@
+"""Plans: what a study asks for, as case descriptions (:mod:`lab.engine.cases`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lab.engine import study as S
+from lab.engine.search import Search
+
+# --- plans: what a study asks for -----------------------------------------------------
+
+
+def model_label(spec: S.ModelSpec) -> str:
+    p = S.params_dict(spec.params)
+    if not p:
+        return spec.builder
+    return f"{spec.builder}({','.join(f'{k}={v}' for k, v in p.items())})"
+
+
+def base_desc(
+    study: S.Study, c: S.ControllerSpec, fingerprint: str, imp: S.ImperfectionSpec | None = None
+) -> dict:
+    desc = {
+        "kind": "trial",
+        "model": {"builder": study.model.builder, "params": S.params_dict(study.model.params)},
+        "controller": {"name": c.name, "params": S.resolved_controller_params(study, c)},
+        "simulation": {
+            "t_final_s": study.simulation.t_final_s,
+            "dt_s": study.simulation.dt_s,
+            "record_dt_s": study.simulation.record_dt_s,
+        },
+        "failure": S.params_dict(study.failure),
+        "trajectory_dt_s": study.output.trajectory_dt_s if study.output.trajectories else None,
+        "code": fingerprint,
+    }
+    # Only non-empty imperfections enter the description: an ideal entry is then the
+    # very same case as in an ideal study (same key, same stored result).
+    if imp is not None:
+        for part in ("sensing", "actuation", "plant"):
+            if getattr(imp, part):
+                desc[part] = S.params_dict(getattr(imp, part))
+    return desc
+
+
+def dist_desc(study: S.Study, link=None, at_frac=None, **magnitude) -> dict:
+    d = study.disturbance
+    return {
+        "kind": d.kind,
+        "link": d.link if link is None else link,
+        "at_frac": d.at_frac if at_frac is None else at_frac,
+        "t_s": d.t_s,
+        **magnitude,
+    }
+
+
+def grid_disturbances(study: S.Study) -> list[dict]:
+    """Every grid case: each push point, each direction, each magnitude."""
+    d = study.disturbance
+    out = []
+    for link, at in d.where():
+        for sign in d.directions:
+            if d.kind == "impulse":
+                out += [dist_desc(study, link, at, impulse_Ns=sign * x) for x in d.impulse_Ns]
+            else:
+                out += [
+                    dist_desc(study, link, at, force_N=sign * f, duration_s=t)
+                    for f in d.force_N
+                    for t in d.duration_s
+                ]
+    return out
+
+
+def bound_available() -> tuple[bool, str]:
+    """(True, "") if :func:`lab.analysis.bound.recoverability_bound` imports, else
+    (False, why): a broken optional dependency of the bound must not stop a study."""
+    import importlib
+
+    try:
+        mod = importlib.import_module("lab.analysis.bound")
+    except Exception as err:  # noqa: BLE001 - another module's problem, reported
+        return False, f"lab.analysis.bound does not import: {type(err).__name__}: {err}"
+    if not hasattr(mod, "recoverability_bound"):
+        return False, "lab.analysis.bound has no recoverability_bound"
+    return True, ""
+
+
+def bound_desc(study: S.Study, fingerprint: str) -> dict:
+    d = study.disturbance
+    return {
+        "kind": "bound",
+        "model": {"builder": study.model.builder, "params": S.params_dict(study.model.params)},
+        "disturbance_point": {"link": d.link, "at_frac": d.at_frac},
+        "failure": S.params_dict(study.failure),
+        "params": S.params_dict(study.bound.params),
+        "code": fingerprint,
+    }
+
+
+@dataclass
+class StudyRun:
+    """The driver's bookkeeping for one study."""
+
+    study: S.Study
+    rows: list[dict] = field(default_factory=list)  # one per (controller, variant, disturbance)
+    searches: list[tuple[S.ControllerSpec, Search, dict]] = field(default_factory=list)
+    bound: dict | None = None
+    notes: list[str] = field(default_factory=list)
+    errors: int = 0

@@ -1,0 +1,168 @@
+"""The tidy study table, built from stored results only: one row per (study,
+controller, disturbance, model variant), unit-suffixed columns."""
+
+from __future__ import annotations
+
+import math
+
+import pandas as pd
+
+from lab.core.paper import paper_max_impulse
+from lab.engine import study as S
+from lab.engine.plan import StudyRun, model_label
+from lab.engine.search import Search
+
+# Measured wall times reported by sampled controllers: they differ from run to run,
+# so they are the only columns outside the bit-for-bit reproducibility guarantee.
+TIMING_COLUMNS = ("solve_us_p50", "solve_us_p95", "solve_us_max")
+
+
+def static_columns(
+    study: S.Study, c: S.ControllerSpec, paper: dict, imp: S.ImperfectionSpec | None = None
+) -> dict:
+    value, note = paper_max_impulse(c.paper, paper)
+    d = study.disturbance
+    cols = {
+        "study": study.name,
+        "controller": c.name,
+        "variant": c.variant,
+        "model": model_label(study.model),
+        "disturbance": d.kind,
+        "push_link": d.link,
+        "push_at_frac": d.at_frac,
+        "push_time_s": d.t_s,
+        "_paper": (value, note),
+    }
+    if imp is not None:
+        cols["imperfection"] = imp.name
+        cols["seed"] = math.nan if imp.seed is None else imp.seed
+        if imp.sensing or imp.actuation or imp.plant:
+            # the paper's numbers are for the ideal case only
+            cols["_paper"] = (math.nan, "the paper has no imperfect case")
+    return cols
+
+
+def _metric_columns(rec: dict | None) -> dict:
+    if rec is None:
+        return {}
+    if rec["status"] != "ok":
+        return {"survived": False, "error": (rec.get("error") or "").splitlines()[0]}
+    return {**rec["result"], "error": ""}
+
+
+def study_table(r: StudyRun) -> pd.DataFrame:
+    st = r.study
+    bound_Ns = math.nan
+    if r.bound is not None and r.bound.get("status") == "ok":
+        res = r.bound["result"]
+        bound_Ns = float(res["bound_Ns"])
+        r.notes.append(
+            f"bound_Ns: lab.recoverability_bound with the study's model, push point and "
+            f"failure criteria (status {res.get('bound_status', '')!r})"
+        )
+        if not res.get("bound_success", True):
+            r.notes.append("bound_Ns: the bound's solver did not report success; read with care")
+    elif r.bound is not None and r.bound.get("status") == "error":
+        first = (r.bound.get("error") or "").splitlines()[0]
+        r.notes.append(f"bound_Ns is NaN: lab.recoverability_bound failed: {first}")
+    records = []
+    for row in r.rows:
+        value, note = row["_paper"]
+        out = {k: v for k, v in row.items() if not k.startswith("_")}
+        if st.search is not None:
+            search: Search = row["_search"]
+            out.update(search.summary())
+            at_max = row["_recs"].get(search.lo) if search.lo is not None else None
+            at_fail = row["_recs"].get(search.hi) if search.hi is not None else None
+            fail_metrics = _metric_columns(at_fail)
+            out["first_failure"] = fail_metrics.get("failure", "")
+            out["first_failure_time_s"] = fail_metrics.get("failure_time_s", math.nan)
+            out["first_failure_detail"] = fail_metrics.get("failure_detail", "")
+            errs = [e.splitlines()[0] for e in search.errors.values()]
+            out["error"] = errs[0] if errs else ""
+            out["paper_max_impulse_Ns"] = value
+            out["paper_note"] = note
+            out["diff_from_paper_Ns"] = out["max_impulse_Ns"] - value
+            out["bound_Ns"] = bound_Ns
+            out["fraction_of_bound"] = out["max_impulse_Ns"] / bound_Ns
+            m = _metric_columns(at_max)
+            for drop in ("survived", "failure", "failure_time_s", "failure_detail", "error"):
+                m.pop(drop, None)
+            out.update(m)
+            out["case_key"] = at_max["key"] if at_max else ""
+        else:
+            rec = row["_rec"]
+            out.update(
+                {
+                    "impulse_Ns": out.get("impulse_Ns", math.nan)
+                    if st.disturbance.kind == "impulse"
+                    else out["force_N"] * out["duration_s"],
+                }
+            )
+            out.update(_metric_columns(rec))
+            out["paper_max_impulse_Ns"] = value
+            out["paper_note"] = note
+            out["bound_Ns"] = bound_Ns
+            out["fraction_of_bound"] = out["impulse_Ns"] / bound_Ns
+            out["case_key"] = rec["key"] if rec else ""
+            if rec is not None and rec["status"] != "ok":
+                r.errors += 1
+        records.append(out)
+    df = pd.DataFrame.from_records(records)
+    df = df[_column_order(df.columns)]
+    df.attrs["notes"] = list(r.notes)
+    df.attrs["study"] = st.name
+    return df
+
+
+_FIRST = [
+    "study",
+    "controller",
+    "variant",
+    "imperfection",
+    "seed",
+    "model",
+    "disturbance",
+    "push_link",
+    "push_at_frac",
+    "push_time_s",
+    "impulse_Ns",
+    "force_N",
+    "duration_s",
+    "max_impulse_Ns",
+    "first_failure_Ns",
+    "paper_max_impulse_Ns",
+    "paper_note",
+    "diff_from_paper_Ns",
+    "bound_Ns",
+    "fraction_of_bound",
+    "survived",
+    "failure",
+    "failure_time_s",
+    "failure_detail",
+    "first_failure",
+    "first_failure_time_s",
+    "first_failure_detail",
+    "resolution_Ns",
+    "low_Ns",
+    "high_Ns",
+    "outcome",
+    "monotone",
+    "non_monotone_Ns",
+    "cases_run",
+    "probe_errors",
+]
+
+
+def _column_order(cols) -> list[str]:
+    cols = list(cols)
+    first = [c for c in _FIRST if c in cols]
+    last = [c for c in ("error", "case_key") if c in cols]
+    return first + [c for c in cols if c not in first and c not in last] + last
+
+
+def table_equal(a: pd.DataFrame, b: pd.DataFrame, ignore=TIMING_COLUMNS) -> bool:
+    """Bit-for-bit equality of two study tables (NaN equals NaN), except ``ignore``."""
+    cols_a = [c for c in a.columns if c not in ignore]
+    cols_b = [c for c in b.columns if c not in ignore]
+    return cols_a == cols_b and a[cols_a].equals(b[cols_b])

@@ -1,0 +1,2 @@
+"""Reports: export, plots and animations.  They render what the store holds.
+"""

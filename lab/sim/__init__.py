@@ -1,0 +1,3 @@
+"""The simulator on the core: the controller protocol, compiled rollouts, :func:`simulate`
+-> Trajectory, imperfections and per-trial metrics.
+"""
