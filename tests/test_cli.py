@@ -223,3 +223,22 @@ def test_help_mentions_the_shared_options(argv, capsys):
     out = capsys.readouterr().out
     for opt in ("--out", "--jobs", "--scheduler", "--quiet"):
         assert opt in out
+
+
+def test_compare_results_finds_a_changed_cell_and_ignores_timing(tmp_path):
+    from lab.cli.results import compare_folders
+
+    head = "study,controller,max_impulse_Ns,solve_us_p50,case_key\n"
+    for side, (value, timing, key) in {
+        "a": ("8.5", "12.0", "k1"),
+        "b": ("8.5", "99.0", "k2"),
+    }.items():
+        (tmp_path / side / "s").mkdir(parents=True)
+        (tmp_path / side / "s" / "table.csv").write_text(head + f"s,lqr,{value},{timing},{key}\n")
+    assert compare_folders(tmp_path / "a", tmp_path / "b") == {"s": "same"}
+    # one digit of a result differs: found, and the exit code says so
+    (tmp_path / "b" / "s" / "table.csv").write_text(head + "s,lqr,8.50000001,12.0,k1\n")
+    assert compare_folders(tmp_path / "a", tmp_path / "b") == {
+        "s": "values differ in max_impulse_Ns"
+    }
+    assert cli.main(["compare-results", str(tmp_path / "a"), str(tmp_path / "b")]) == 1

@@ -28,6 +28,7 @@ CLI_MODULES: tuple[str, ...] = (
     "lab.cli.bound",  # balance-lab bound
     "lab.cli.human",  # balance-lab compare-human
     "lab.cli.animate",  # balance-lab animate
+    "lab.cli.results",  # balance-lab compare-results
 )
 
 
