@@ -11,6 +11,13 @@
   records ``info`` (solve time, solver status, ...).
 
 Neither kind owns a simulator or writes files.
+
+Both share one optional method, :meth:`Controller.default_trial`: the start state
+and failure criteria a generic trial of the controller needs when the lab's defaults
+(upright rest, :class:`lab.core.failure.FailureCriteria`) do not suit it.  A class
+that subclasses its protocol explicitly inherits the default (``None``: the lab's
+defaults suit it), so callers write ``ctrl.default_trial() or {}`` and never look the
+method up by name.
 """
 
 from __future__ import annotations
@@ -42,7 +49,22 @@ class Law:
 
 
 @runtime_checkable
-class ContinuousController(Protocol):
+class Controller(Protocol):
+    """What both kinds share: ``kind``, the ``model`` they control, and the optional
+    :meth:`default_trial`."""
+
+    kind: str
+    model: Any
+
+    def default_trial(self) -> dict | None:
+        """Keywords of :func:`lab.simulate` (``x0``, ``criteria``) that a generic trial
+        of this controller needs beyond the lab's defaults, or ``None`` (this default:
+        upright rest and the lab's failure criteria suit it)."""
+        return None
+
+
+@runtime_checkable
+class ContinuousController(Controller, Protocol):
     kind: str  # "continuous"
     model: Any
     nz: int
@@ -53,7 +75,7 @@ class ContinuousController(Protocol):
 
 
 @runtime_checkable
-class SampledController(Protocol):
+class SampledController(Controller, Protocol):
     kind: str  # "sampled"
     model: Any
     period_s: float

@@ -59,7 +59,7 @@ import math
 import casadi as ca
 import numpy as np
 
-from controllers.base import Law, split_state
+from controllers.base import ContinuousController, Law, split_state
 from controllers.copr import CoPRegulator
 from controllers.registry import register
 from lab.core.disturbances import Impulse, Push
@@ -69,6 +69,7 @@ from lab.core.params import ChainParams, Link
 MODEL_INERTIAS = ("fitted", "torso", "rod")
 LEG_FACTOR = 0.95  # Section V: L1m = 0.95 (L1r + L2r), so the robot's knee stays bent
 OBSERVE_FOOT_M = (-1.0, 1.0)  # [m] a CoP bound that lets a trial run through an excursion
+MAX_COND_J = 1e8  # cond(J_r) beyond which J_r^T J_r keeps no digit (ModelTracking.check_start)
 
 
 # --- the generalized inverse -----------------------------------------------------
@@ -210,7 +211,7 @@ def _top_disturbance(d):
 
 
 @register("tracking", default_model="planar_biped")
-class ModelTracking:
+class ModelTracking(ContinuousController):
     """Eqs. (11)-(15) with Section V's gains.  ``model`` is the robot (a chain of at
     least 3 links); the tracked double pendulum is fitted to it here."""
 
@@ -268,8 +269,8 @@ class ModelTracking:
         start, since upright rest has straight knees where ``J_r`` loses rank (its z
         rows vanish); a rest check that allows the bent knee; and a CoP bound wide
         enough (:data:`OBSERVE_FOOT_M`) to watch the robot's CoP leave the real foot,
-        which it does by design (it sits the bent legs' CM offset, 22.6 mm for Table
-        III, ahead of the model's, whose CoP the regulator holds inside the foot):
+        which it does by design (it sits the bent legs' CM offset ahead of the
+        model's, whose CoP the regulator holds inside the foot):
         measure that excursion (studies.model_tracking.metrics), do not count it as a
         fall."""
         from lab.core.failure import FailureCriteria
@@ -335,7 +336,27 @@ class ModelTracking:
         vm = Jbar_m @ (Jr @ v)
         return qm, vm
 
+    def check_start(self, x0) -> None:
+        """A ``ValueError`` unless Eq. (15) can be evaluated at ``x0``: ``J_r`` (4 x 3)
+        must have full column rank, or ``J_r^T J_r`` in :func:`generalized_inverse` is
+        singular and the torques are rounding noise (straight knees, upright rest: the
+        z rows of ``J_r`` vanish).  Rank is judged by ``cond(J_r) > 1e8``: the inverse
+        solves with ``J_r^T J_r``, whose condition number ``cond(J_r)^2`` then exceeds
+        ``1 / eps`` (1e16), so no digit of the solution is left."""
+        q, v = split_state(np.asarray(x0, float), self.model.nq)
+        Jr = np.array(self.robot_points(q, v)[2])
+        cond = np.linalg.cond(Jr)
+        if not cond < MAX_COND_J:
+            raise ValueError(
+                f"tracking cannot start from x0 = {np.round(q, 4).tolist()} rad: the robot's "
+                f"operating-point Jacobian J_r is singular there (cond(J_r) = {cond:.3g} > "
+                f"{MAX_COND_J:g}; straight knees lose the z rows), so Eq. (15) has no "
+                "torque; start from ctrl.default_trial(): lab.simulate(model, ctrl, push, "
+                "**ctrl.default_trial()) (the bent-knee posture and criteria for it)"
+            )
+
     def initial_state(self, x0):
+        self.check_start(x0)
         qm, vm = self.fit(x0)
         for d in self.model_disturbances:
             if isinstance(d, Impulse):

@@ -272,3 +272,31 @@ def test_default_trial_starts_bent_and_survives_a_small_push(robot):
     tr = lab.simulate(robot, ctrl, lab.Impulse(5.0), **ctrl.default_trial())
     assert tr.recovered, tr.failure_detail
     assert abs(tr.com[-1, 0]) < 1e-3  # CM_TOL_M: over the ankle
+
+
+def test_upright_rest_is_refused_naming_default_trial(robot):
+    """Straight knees: the z rows of J_r vanish (an analytic fact: hip and head sit
+    at their highest, dz/dq = 0), so cond(J_r) is infinite and Eq. (15) has no torque.
+    The trial must stop with a ValueError that says where to start, not report a CoP
+    of rounding noise as a "cop" failure."""
+    ctrl = controllers.make("tracking", robot)
+    J = operating_jacobian(robot, np.zeros(3))
+    np.testing.assert_allclose(J[[1, 3]], 0.0, atol=1e-12)  # z rows: rounding only
+    with pytest.raises(ValueError, match=r"ctrl\.default_trial\(\)") as err:
+        lab.simulate(robot, ctrl, lab.Impulse(5.0), t_final=0.1)
+    assert "x0 = [0.0, 0.0, 0.0]" in str(err.value)
+    # a bent knee of 0.3 rad is far from singular: it starts (and here survives 0.5 s)
+    x0 = np.array([0.15, -0.3, 0.15, 0.0, 0.0, 0.0])
+    ctrl.check_start(x0)
+
+
+def test_default_trial_is_declared_by_the_protocol(robot):
+    """The controller protocol gives every controller that subclasses it a
+    default_trial (None: the lab's defaults suit it); tracking overrides it."""
+    from controllers.base import Controller
+
+    assert Controller.default_trial(object()) is None
+    ctrl = controllers.make("tracking", robot)
+    assert isinstance(ctrl, Controller)
+    assert type(ctrl).default_trial is not Controller.default_trial
+    assert set(ctrl.default_trial()) == {"x0", "criteria"}
