@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from lab.engine import python_study as P
 from lab.engine import runner
 from lab.engine import study as S
 from lab.engine.store import Store
@@ -20,7 +21,7 @@ from lab.reports import export
 
 
 def run_studies(
-    studies: Iterable[str | Path | S.Study],
+    studies: Iterable[str | Path | S.Study | P.PythonStudy],
     *,
     out: str | Path = "results",
     write: bool = True,
@@ -31,7 +32,7 @@ def run_studies(
     ``out/<study>/``.  ``engine`` keywords go to :func:`lab.engine.runner.run_studies`
     (``executor``, ``jobs``, ``scheduler``, ``progress``, ``retry_errors``, ``window``).
     Returns ``({study: table}, stats)``."""
-    studies = [s if isinstance(s, S.Study) else S.load(s) for s in studies]
+    studies = [P.load_any(s) for s in studies]
     tables, stats = runner.run_studies(studies, out=out, **engine)
     if write:
         out = Path(out)
@@ -42,8 +43,8 @@ def run_studies(
 
 
 def run_study(study: str | Path | S.Study, **kw) -> pd.DataFrame:
-    """Run one study (a shipped name such as ``"paper-fig6"``, a TOML path, or a
-    :class:`lab.engine.study.Study`), write its outputs, and return its tidy table.
+    """Run one study (a shipped name such as ``"paper-fig6"`` or ``"paper-fig15"``, a
+    TOML path, or a loaded study), write its outputs, and return its tidy table.
     Keywords as :func:`run_studies`."""
     tables, _ = run_studies([study], **kw)
     return next(iter(tables.values()))

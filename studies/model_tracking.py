@@ -1,10 +1,12 @@
 """Studies ``paper-fig13-14`` and ``paper-fig15`` (Section V): the 3-link biped of
 Table III tracks a double pendulum balanced by the CoP regulator.
 
-Written as Python functions because the TOML schema (``lab/study.py``) has no key
-for a starting posture other than upright rest, no recovery judgement other than
-"back at upright rest", and no way to hand the simulated push to a controller (see
-the README's "Model tracking" section).
+Written as Python functions because the TOML schema (:mod:`lab.engine.study`) has
+no key for a starting posture other than upright rest, no recovery judgement other
+than "back at upright rest", and no way to hand the simulated push to a controller
+(see the README's "Model tracking" section).  The engine runs them as it runs the
+TOML studies (:mod:`lab.engine.python_study`): one stored case per study, calling
+:func:`run`, tabulated in :data:`COLUMNS` order.
 
 * ``paper-fig13-14``: 17 N s impulse at the middle of the torso (Figs. 13, 14).
 * ``paper-fig15``: 100 N for 0.1 s at the middle of the torso (Fig. 15).
@@ -40,6 +42,37 @@ CM_TOL_M = 1e-3  # [m] "CM over the ankle" at t_final (the paper's plots resolve
 REST_TOL_RADPS = 1e-2  # [rad/s] "at rest" at t_final
 ROBOT_INERTIAS = ("table", "table_about_joint", "rod")
 POINTS = ("hip_x", "hip_z", "head_x", "head_z")
+MODEL = "planar_biped"  # the robot's builder (lab.core.models): the reports draw it
+# The keys of metrics(), in table order (lab.engine.python_study builds the table).
+COLUMNS = (
+    "failure",
+    "e_max_m",
+    "e_rms_m",
+    *(f"e_{p}_max_m" for p in POINTS),
+    "cop_robot_min_m",
+    "cop_robot_max_m",
+    "cop_model_min_m",
+    "cop_model_max_m",
+    "cop_dev_max_m",
+    "cop_dev_rms_m",
+    "cop_dev_final_m",
+    "cop_out_max_m",
+    "cop_out_s",
+    "cop_out_first_s",
+    "cop_out_last_s",
+    "tip_angular_impulse_Nms",
+    "tip_angle_max_deg",
+    "heel_lift_mm",
+    "tip_lifted_s",
+    "knee_min_rad",
+    "knee_max_rad",
+    "com_initial_m",
+    "com_final_m",
+    "model_com_final_m",
+    "v_final_max_radps",
+    "cm_offset_m",
+    "recovered",
+)
 
 STUDIES = {
     "paper-fig13-14": dict(
@@ -272,59 +305,17 @@ def table(names=tuple(STUDIES), variants=VARIANTS) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def plot(result: dict, path) -> None:
-    """Figs. 13/14 as one PNG: the operating points of model (dashed) and robot (x,
-    then z), the tracking errors, the two CoPs against the foot, and the CM (robot,
-    model, and the model's desired CM of Eq. 14)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    tr = result["trajectory"]
-    info = tr.info
-    fig, axes = plt.subplots(5, 1, figsize=(7, 11), sharex=True)
-    colors = dict(zip(POINTS, ("C0", "C1", "C2", "C3")))
-    for ax, axis in zip(axes[:2], ("x", "z")):
-        for p in (f"hip_{axis}", f"head_{axis}"):
-            ax.plot(tr.t, info[f"robot_{p}_m"], color=colors[p], label=f"robot {p}")
-            ax.plot(tr.t, info[f"model_{p}_m"], color=colors[p], ls="--", label=f"model {p}")
-        ax.set_ylabel(f"operating point {axis} [m]")
-        ax.legend(ncol=2, fontsize=7)
-    for p in POINTS:
-        axes[2].plot(tr.t, 1e3 * info[f"e_{p}_m"], color=colors[p], label=f"e {p}")
-    axes[2].set_ylabel("P_m - P_r [mm]")
-    axes[2].legend(ncol=4, fontsize=7)
-    ax = axes[3]
-    ax.plot(tr.t, tr.cop, color="k", label="robot CoP")
-    ax.plot(tr.t, info["model_cop_m"], color="g", label="model CoP")
-    for edge in FOOT_M:
-        ax.axhline(edge, color="r", lw=0.8, ls=":")
-    ax.set_ylabel("CoP [m]")
-    ax.legend(fontsize=8)
-    ax = axes[4]
-    ax.plot(tr.t, tr.com[:, 0], color="k", label="robot CM x")
-    ax.plot(tr.t, info["model_com_x_m"], color="g", label="model CM x")
-    ax.plot(tr.t, info["model_cm_des_m"], color="g", ls=":", label="model desired CM (Eq. 14)")
-    ax.set_ylabel("CM x [m]")
-    ax.set_xlabel("t [s]")
-    ax.legend(fontsize=8)
-    fig.suptitle(result["title"])
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
 def main(argv=None) -> int:
     """``python -m studies.model_tracking [--variants] [--out DIR]``: print the two
     studies' numbers (with ``--variants``, every reading of :data:`VARIANTS`), and
-    write their plots and the table to ``DIR``."""
+    write the table to ``DIR``.  The plots and the stored trajectories of the paper's
+    reading: ``balance-lab run paper-fig13-14 paper-fig15``."""
     import argparse
     from pathlib import Path
 
     ap = argparse.ArgumentParser(prog="python -m studies.model_tracking", description=main.__doc__)
     ap.add_argument("--variants", action="store_true", help="run every variant too")
-    ap.add_argument("--out", default=None, help="folder for table.csv and <study>.png")
+    ap.add_argument("--out", default=None, help="folder for table.csv")
     args = ap.parse_args(argv)
     variants = VARIANTS if args.variants else {"paper": {}}
     df = table(variants=variants)
@@ -334,9 +325,7 @@ def main(argv=None) -> int:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         df.to_csv(out / "table.csv", index=False)
-        for name in STUDIES:
-            plot(run(name), out / f"{name}.png")
-        print(f"wrote {out}/table.csv and the plots")
+        print(f"wrote {out}/table.csv")
     return 0
 
 

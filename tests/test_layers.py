@@ -6,6 +6,12 @@ it, never one above; nothing inside the project imports the package face ``lab``
 itself (``import lab`` is for users and tests).  The test walks every import with
 ``ast`` (function-level imports too) and names the file and line of each breach, and
 of each import cycle between modules.
+
+One rule narrows a layer further: the reports render what the store holds and never
+simulate, so a ``lab.reports`` module may import only :data:`REPORTS_MAY_IMPORT`
+(the core, the analysis' statistics, the engine's study, store and table, and from
+``lab.engine.cases`` only :data:`REPORTS_MAY_USE`), never ``lab.sim``, a controller,
+a Python study or the engine's runner.
 """
 
 from __future__ import annotations
@@ -30,6 +36,16 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("lab",),  # the package face: lab/__init__.py, lab/__main__.py
 )
 PACKAGES = ("lab", "controllers", "studies")
+REPORTS_MAY_IMPORT = (
+    "lab.core",
+    "lab.analysis",
+    "lab.engine.study",
+    "lab.engine.store",
+    "lab.engine.table",
+    "lab.reports",
+)
+# names a report may take from a module outside REPORTS_MAY_IMPORT (none simulates)
+REPORTS_MAY_USE = {"lab.engine.cases": {"package_versions"}}
 
 
 def module_name(path: Path) -> str:
@@ -105,6 +121,62 @@ def test_every_import_runs_downward():
                 f"(layer {LAYERS[hi][0]}, above it)"
             )
     assert not breaches, "imports against the declared direction:\n" + "\n".join(breaches)
+
+
+def _from_names(path: Path) -> dict[int, set[str]]:
+    """line -> the names a ``from ... import`` on that line takes."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    out: dict[int, set[str]] = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            out.setdefault(node.lineno, set()).update(a.name for a in node.names)
+    return out
+
+
+def reports_breaches(path: Path, known: dict[str, Path]) -> list[str]:
+    """Each import of a reports module outside :data:`REPORTS_MAY_IMPORT`."""
+    names = _from_names(path)
+    out = []
+    for line, target in imports(path, known):
+        if any(target == p or target.startswith(p + ".") for p in REPORTS_MAY_IMPORT):
+            continue
+        if target in REPORTS_MAY_USE and names.get(line, {"*"}) <= REPORTS_MAY_USE[target]:
+            continue
+        out.append(
+            f"{path.relative_to(ROOT)}:{line}: {module_name(path)} imports {target}: the "
+            "reports render the store and never simulate (allowed: "
+            f"{', '.join(REPORTS_MAY_IMPORT)})"
+        )
+    return out
+
+
+def test_reports_render_the_store_and_never_simulate():
+    known = project_modules()
+    breaches = [
+        b
+        for mod, path in known.items()
+        if layer_of(mod) == layer_of("lab.reports")
+        for b in reports_breaches(path, known)
+    ]
+    assert not breaches, "reports importing what simulates:\n" + "\n".join(breaches)
+
+
+def test_the_reports_rule_sees_a_simulating_import():
+    """The rule can fail: a scratch report importing the simulator, a controller, a
+    Python study or the engine's worker side is refused; the store is not."""
+    bad = ROOT / "lab" / "reports" / "_reports_probe.py"
+    try:
+        bad.write_text(
+            "from lab.sim.simulate import simulate\n"
+            "import controllers\n"
+            "from studies import model_tracking\n"
+            "from lab.engine.cases import run_case\n"
+            "from lab.engine.store import Store\n"
+        )
+        found = reports_breaches(bad, project_modules())
+        assert [b.split(":")[1] for b in found] == ["1", "2", "3", "4"], found
+    finally:
+        bad.unlink()
 
 
 def test_no_import_cycles():

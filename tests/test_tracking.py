@@ -9,6 +9,7 @@ import math
 
 import casadi as ca
 import numpy as np
+import pandas as pd
 import pytest
 
 import controllers
@@ -300,3 +301,27 @@ def test_default_trial_is_declared_by_the_protocol(robot):
     assert isinstance(ctrl, Controller)
     assert type(ctrl).default_trial is not Controller.default_trial
     assert set(ctrl.default_trial()) == {"x0", "criteria"}
+
+
+def test_paper_fig15_through_the_engine_is_the_direct_run_bit_for_bit(fig15, tmp_path):
+    """lab.run_study("paper-fig15") runs the study in a worker, stores its summary
+    and trajectory, and tabulates the stored result: the table is the direct call's
+    summary, value for value (the store's JSON keeps floats exactly), in COLUMNS
+    order; running again computes nothing."""
+    out = tmp_path / "results"
+    tables, stats = lab.run_studies(["paper-fig15"], out=out, jobs=1)
+    table = tables["paper-fig15"]
+    assert stats.computed == 1
+    assert list(table.columns) == ["study", *mt.COLUMNS]
+    assert list(fig15["summary"]) == list(mt.COLUMNS)  # COLUMNS is metrics' own order
+    for k, v in fig15["summary"].items():
+        got = table.iloc[0][k]
+        assert got == v or (isinstance(v, float) and math.isnan(v) and math.isnan(got)), k
+    folder = out / "paper-fig15"
+    for f in ("table.csv", "table.md", "manifest.json", "paper-fig15.png"):
+        assert (folder / f).exists(), f
+    frame = pd.read_csv(folder / "trajectories" / "paper-fig15.csv")
+    np.testing.assert_array_equal(frame["cop_m"], fig15["trajectory"].cop)  # every record
+    again, stats = lab.run_studies(["paper-fig15"], out=out, jobs=1, write=False)
+    assert (stats.computed, stats.from_store) == (0, 1)
+    assert again["paper-fig15"].equals(table)

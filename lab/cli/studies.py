@@ -11,6 +11,7 @@ from lab.core.models import parse_assignments, parse_model
 
 def _list(args) -> int:
     import controllers
+    from lab.engine import python_study as P
     from lab.engine import study as S
 
     print("studies:")
@@ -26,8 +27,8 @@ def _list(args) -> int:
         missing = sorted({c.name for c in st.controllers} - registered)
         flag = f"  [needs {', '.join(missing)}: not registered]" if missing else ""
         print(f"  {n:<{width}}  {st.kind:<6}  {st.title}{flag}")
-    for n in sorted(PY_STUDIES):
-        print(f"  {n:<{width}}  python  {PY_STUDIES[n]}")
+    for n in P.available():
+        print(f"  {n:<{width}}  python  {P.PY_STUDIES[n]}")
     print("controllers:")
     for name in controllers.available():
         params = ", ".join(f"{k}={v!r}" for k, v in controllers.parameters(name).items())
@@ -44,60 +45,26 @@ def _print_table(df, stream=None) -> None:
     )
 
 
-# Studies that the TOML schema cannot express (the biped's bent-knee start, recovery
-# judged by the CM over the ankle, the push handed to the tracked model): a module
-# with ``run(name) -> {"summary", ...}`` and ``plot(result, path)``.
-PY_STUDIES = {
-    "paper-fig13-14": "studies.model_tracking",
-    "paper-fig15": "studies.model_tracking",
-}
-
-
-def _run_python_study(name: str, out: str) -> None:
-    import importlib
-    from pathlib import Path
-
-    import pandas as pd
-
-    from lab.reports import export
-
-    mod = importlib.import_module(PY_STUDIES[name])
-    res = mod.run(name)
-    folder = Path(out) / name
-    folder.mkdir(parents=True, exist_ok=True)
-    df = pd.DataFrame([{"study": name, **res["summary"]}])
-    df.to_csv(folder / "table.csv", index=False)
-    (folder / "table.md").write_text(f"# {res['title']}\n\n{export.to_markdown(df)}\n")
-    mod.plot(res, folder / f"{name}.png")
-    print(f"\n{name}: {res['title']}")
-    _print_table(df.drop(columns="study").T.reset_index().set_axis(["quantity", "value"], axis=1))
-    print(f"-> {folder}/")
-
-
 def _run(args) -> int:
     from lab import run
+    from lab.engine import python_study as P
     from lab.engine import study as S
     from lab.reports import export
 
-    names = args.studies or [n for n in S.available() if n.startswith("paper-")] + sorted(
-        PY_STUDIES
-    )
-    py_names = [n for n in names if n in PY_STUDIES]
-    names = [n for n in names if n not in PY_STUDIES]
+    names = args.studies or [n for n in S.available() if n.startswith("paper-")] + P.available()
     studies, errors = [], []
     for n in names:
         try:
-            st = S.load(n)
-            S.check_runnable(st)
+            st = P.load_any(n)
+            if st.kind != "python":  # a Python study checks its own inputs
+                S.check_runnable(st)
             studies.append(st)
         except ValueError as err:
             errors.append(str(err))
     for e in errors:
         print(f"balance-lab: error: {e}", file=sys.stderr)
-    for n in py_names:
-        _run_python_study(n, args.out)
     if not studies:
-        return 2 if errors or not py_names else 0
+        return 2
     if errors and not args.quiet:
         print(f"running the other {len(studies)} studies", file=sys.stderr)
     tables, stats = run.run_studies(

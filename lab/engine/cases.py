@@ -166,6 +166,22 @@ def _run_bound(desc: dict) -> tuple[dict, None]:
     }, None
 
 
+def _run_python(desc: dict) -> tuple[dict, bytes | None]:
+    """A Python study (:mod:`lab.engine.python_study`): the module's ``run(study,
+    **variant)``; its summary is the result, its trajectory the frame."""
+    import importlib
+
+    from lab.engine.store import frame_to_bytes
+
+    res = importlib.import_module(desc["module"]).run(desc["study"], **desc["variant"])
+    blob = None
+    if desc.get("trajectory_dt_s"):
+        traj = res["trajectory"]
+        every = max(1, int(round(desc["trajectory_dt_s"] / traj.meta["record_dt"])))
+        blob = frame_to_bytes(traj.to_frame(every=every))
+    return dict(res["summary"]), blob
+
+
 def run_case(desc: dict) -> dict:
     """Run one case from its description (in a worker).  Never raises: an exception
     or a non-finite state becomes ``status = "error"`` with the error text."""
@@ -179,6 +195,8 @@ def run_case(desc: dict) -> dict:
                 result, blob = _run_trial(desc)
             elif desc["kind"] == "bound":
                 result, blob = _run_bound(desc)
+            elif desc["kind"] == "python":
+                result, blob = _run_python(desc)
             else:
                 raise ValueError(f"case kind {desc['kind']!r} is unknown")
         rec.update(status="ok", result=result, trajectory=blob, error=None)

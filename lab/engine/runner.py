@@ -24,6 +24,7 @@ from pathlib import Path
 import pandas as pd
 
 from lab.core.paper import paper_data
+from lab.engine import python_study as P
 from lab.engine import study as S
 from lab.engine.cases import code_fingerprint, run_case
 from lab.engine.executors import make_executor
@@ -160,13 +161,17 @@ def plan_and_run(
     paper = paper_data()
     kinds = {}
     for st in studies:
-        kinds.update({(st.name, *k): v for k, v in S.check_runnable(st).items()})
+        if st.kind != "python":
+            kinds.update({(st.name, *k): v for k, v in S.check_runnable(st).items()})
     has_bound, why_no_bound = bound_available()
 
     runs: list[StudyRun] = [StudyRun(st) for st in studies]
     estimate = 0
     for r in runs:
         st = r.study
+        if st.kind == "python":
+            estimate += 1
+            continue
         estimate += len(st.controllers) * max(1, len(st.imperfections)) * (
             len(grid_disturbances(st)) if st.search is None else Search(st.search).estimate()
         ) + int(st.bound.enabled and has_bound)
@@ -177,6 +182,15 @@ def plan_and_run(
 
     for r in runs:
         st = r.study
+        if st.kind == "python":  # one case: the module's run() in a worker
+            row = {"_rec": None}
+            r.rows.append(row)
+
+            def on_python(rec, row=row):
+                row["_rec"] = rec
+
+            drv.request(P.case_desc(st, fingerprint), on_python, st.name, "python", None, (0,))
+            continue
         if st.bound.enabled:
             if has_bound:
                 r.bound = {"status": "pending"}
@@ -226,7 +240,8 @@ def plan_and_run(
 
     tables = {}
     for r in runs:
-        tables[r.study.name] = study_table(r)
+        st = r.study
+        tables[st.name] = P.table(st, r.rows[0]["_rec"]) if st.kind == "python" else study_table(r)
     drv.stats.wall_s = time.perf_counter() - t0
     drv.stats.store = str(store.path)
     return tables, drv.stats
@@ -262,7 +277,7 @@ def _advance(drv: _Driver, st: S.Study, c, search: Search, row: dict, base: dict
 
 
 def run_studies(
-    studies: Iterable[str | Path | S.Study],
+    studies: Iterable[str | Path | S.Study | P.PythonStudy],
     *,
     out: str | Path = "results",
     executor: cf.Executor | None = None,
@@ -279,8 +294,10 @@ def run_studies(
     ``executor`` (any :class:`concurrent.futures.Executor`) wins over ``jobs`` and
     ``scheduler``; with it, ``window`` bounds the cases submitted at once (None: no
     bound; an executor that runs cases at ``submit`` needs 1 for the store to see
-    each case as it finishes).  Returns ``({study: table}, stats)``."""
-    studies = [s if isinstance(s, S.Study) else S.load(s) for s in studies]
+    each case as it finishes).  A study is a TOML study's name or path, a Python
+    study's name (:mod:`lab.engine.python_study`), or a loaded study.  Returns
+    ``({study: table}, stats)``."""
+    studies = [P.load_any(s) for s in studies]
     names = [s.name for s in studies]
     if len(set(names)) != len(names):
         raise ValueError(f"studies {names!r}: each study may be named once")

@@ -1,14 +1,19 @@
 """Stick-figure animations as GIF, the way the paper's Figs. 7, 8 and 15 show them
-(matplotlib with its Pillow writer; no external encoder).
+(matplotlib with its Pillow writer; no external encoder), drawn from the trajectories
+a study's cases stored (:meth:`lab.engine.store.Store.trajectory`).  Nothing here
+simulates: ``balance-lab animate`` (:mod:`lab.cli.animate`) runs the study behind a
+figure through the engine, which resumes from the store, and hands its table and
+store to :func:`render`.
 
-* ``fig7``: the constrained LQR (``clqr``, light green) and the CoP regulator
-  (``copr``, dark blue) side by side on the same 17 N s impulse, Fig. 4's model.
-* ``fig8``: the CoP regulator's response to a 23 N s impulse.
-* ``fig15``: the 3-link robot (black) and the double pendulum it tracks (green),
-  100 N for 0.1 s, both CoPs marked (study ``paper-fig15``); ``fig13-14`` is the same
-  at 17 N s.
-* any declared grid study (``studies/<name>.toml``): one panel per controller, at its
-  first disturbance.
+* ``fig7`` (study ``paper-fig9``): the constrained LQR (``clqr``, light green) and the
+  CoP regulator (``copr``, dark blue) side by side on the same 17 N s impulse, Fig. 4's
+  model.
+* ``fig8`` (study ``paper-fig5``): the CoP regulator's response to a 23 N s impulse.
+* ``fig15`` (study ``paper-fig15``): the 3-link robot (black) and the double pendulum
+  it tracks (green), 100 N for 0.1 s, both CoPs marked; ``fig13-14`` (study
+  ``paper-fig13-14``) is the same at 17 N s.
+* any declared grid study that keeps its trajectories: one panel per controller, at
+  its first disturbance.
 
 Every panel draws the foot and its CoP limits; each body's CoP is a dot on the
 foot, in the body's colour, red where the CoP sits on an edge (within
@@ -34,6 +39,12 @@ MODEL_GREEN, ROBOT_BLACK = "#2ca02c", "black"
 FIGURES = ("fig7", "fig8", "fig13-14", "fig15")
 ALIASES = {"paper-fig7": "fig7", "paper-fig8": "fig8", "paper-fig15": "fig15",
            "paper-fig13-14": "fig13-14"}  # fmt: skip
+# the study whose stored trajectories each figure draws
+FIGURE_STUDIES = {"fig7": "paper-fig9", "fig8": "paper-fig5", "fig13-14": "paper-fig13-14",
+                  "fig15": "paper-fig15"}  # fmt: skip
+# a controller's colour in every panel (Fig. 7's), the others in turn
+CONTROLLER_COLORS = {"clqr": LIGHT_GREEN, "copr": DARK_BLUE}
+OTHER_COLORS = ("C1", "C3", "C4", "C5", "C6", "C8")
 OUT_DIR = Path("results") / "animations"
 
 
@@ -169,120 +180,146 @@ def write_gif(panels, frame_t, path, fps: float = 20.0, title: str = "") -> Path
         anim.close()
 
 
-# --- the paper's figures --------------------------------------------------------------
+# --- from stored trajectories --------------------------------------------------------
 
 
-def _trajectory_body(model, tr, color, label, frame_t, lw=3.0) -> Body:
-    return body(model, tr.t, tr.q, tr.cop, color, label, frame_t, lw)
-
-
-def fig7(path, fps=20.0, speed=0.5, t_end=3.0) -> Path | None:
-    """Fig. 7: clqr (light green) and copr (dark blue), 17 N s, side by side.  Returns
-    None, with a message, when ``clqr`` is not registered."""
-    import controllers
-    from lab.core.disturbances import Impulse
-    from lab.core.models import double_pendulum
-    from lab.sim.simulate import simulate
-
-    if "clqr" not in controllers.available():
-        print("animate fig7: controller 'clqr' is not registered; Fig. 7 skipped")
-        return None
-    model = double_pendulum()
-    ft = frame_times(t_end, fps, speed)
-    panels = []
-    for name, color, label in (("clqr", LIGHT_GREEN, "CLQR"), ("copr", DARK_BLUE, "CoPR")):
-        tr = simulate(model, controllers.make(name, model), Impulse(17.0), t_final=t_end)
-        outcome = "recovered" if tr.recovered else f"failed: {tr.failure}"
-        panels.append(
-            Panel((_trajectory_body(model, tr, color, label, ft),), f"{label}, {outcome}")
-        )
-    return write_gif(panels, ft, path, fps, "Fig. 7: 17 N s impulse at the torso's middle")
-
-
-def fig8(path, fps=20.0, speed=0.5, t_end=3.0) -> Path:
-    """Fig. 8: the CoP regulator, 23 N s."""
-    import controllers
-    from lab.core.disturbances import Impulse
-    from lab.core.models import double_pendulum
-    from lab.sim.simulate import simulate
-
-    model = double_pendulum()
-    ft = frame_times(t_end, fps, speed)
-    tr = simulate(model, controllers.make("copr", model), Impulse(23.0), t_final=t_end)
-    panel = Panel((_trajectory_body(model, tr, DARK_BLUE, "CoPR", ft),), "CoPR, 23 N s")
-    return write_gif([panel], ft, path, fps, "Fig. 8: 23 N s impulse at the torso's middle")
-
-
-def tracking_panel(result: dict, frame_t) -> Panel:
-    """Robot (black) and model (green) of a :mod:`studies.model_tracking` result,
-    with both CoPs.  The CoP limits drawn are the robot's real foot."""
-    tr, ctrl = result["trajectory"], result["controller"]
-    info = tr.info
-    qm = np.stack([info["model_q0_rad"], info["model_q1_rad"]], axis=1)
-    model_body = body(
-        ctrl.tracked, tr.t, qm, info["model_cop_m"], MODEL_GREEN, "model", frame_t, 5.0
-    )
-    robot_body = _trajectory_body(ctrl.model, tr, ROBOT_BLACK, "robot", frame_t, 2.0)
-    return Panel((model_body, robot_body), result["title"])
-
-
-def fig15(path, fps=20.0, speed=0.5, t_end=3.0, study="paper-fig15") -> Path:
-    """Fig. 15: model and robot, 100 N for 0.1 s (or ``study="paper-fig13-14"``)."""
-    from studies import model_tracking
-
-    result = model_tracking.run(study, t_final=t_end)
-    ft = frame_times(t_end, fps, speed)
-    return write_gif(
-        [tracking_panel(result, ft)], ft, path, fps, "green: model CoP, black: robot CoP"
-    )
-
-
-def animate_study(name_or_path, path, fps=20.0, speed=0.5, t_end=None) -> Path:
-    """A declared grid study: one panel per controller at its first disturbance."""
-    import controllers
-    from lab.core.models import build_model
-    from lab.engine import study as S
-    from lab.sim.simulate import simulate
-
-    st = S.load(name_or_path)
-    if st.kind != "grid":
-        raise ValueError(
-            f"study {st.name!r} is a search study; animate needs a grid study (fixed pushes)"
-        )
-    from lab.core.disturbances import Impulse, Push
-
-    d = st.disturbance
-    if d.kind == "impulse":
-        dist = Impulse(d.impulse_Ns[0], link=d.link, at=d.at_frac, t=d.t_s)
-    else:
-        dist = Push(d.force_N[0], d.duration_s[0], link=d.link, at=d.at_frac, t=d.t_s)
-    model = build_model(S._model_params(st.model))
-    t_final = st.simulation.t_final_s if t_end is None else t_end
-    ft = frame_times(t_final, fps, speed)
-    colors = (DARK_BLUE, LIGHT_GREEN, "C1", "C3", "C4", "C5")
-    panels = []
-    for c, color in zip(st.controllers, colors * 4):
-        ctrl = controllers.make(c.name, model, **S.resolved_controller_params(st, c))
-        tr = simulate(
-            model, ctrl, dist, t_final=t_final, dt=st.simulation.dt_s, criteria=st.criteria
-        )
-        outcome = "recovered" if tr.recovered else f"failed: {tr.failure}"
-        label = c.name if c.variant == "default" else f"{c.name} ({c.variant})"
-        panels.append(
-            Panel((_trajectory_body(model, tr, color, label, ft),), outcome, st.criteria.foot_m)
-        )
-    return write_gif(panels, ft, path, fps, st.title)
-
-
-def animate(target: str, out_dir=OUT_DIR, fps=20.0, speed=0.5, t_end=3.0) -> Path | None:
-    """``target``: one of :data:`FIGURES` (or ``paper-fig7`` ...) or a study name/path."""
+def figure_key(target: str) -> str | None:
+    """``"fig7"`` for ``fig7`` or ``paper-fig7`` ...; None for a study."""
     key = ALIASES.get(target, target)
-    path = Path(out_dir) / f"{Path(key).stem}.gif"
+    return key if key in FIGURES else None
+
+
+def study_of(target: str) -> str:
+    """The study whose trajectories ``target`` draws (a figure's, or ``target``)."""
+    key = figure_key(target)
+    return FIGURE_STUDIES[key] if key else target
+
+
+def frame_body(model, frame, color, label, frame_t, lw=3.0) -> Body:
+    """A :class:`Body` of ``model`` from a stored trajectory frame (``t_s``,
+    ``q<i>_rad``, ``cop_m``)."""
+    q = np.stack([frame[f"q{i}_rad"].to_numpy() for i in range(model.nq)], axis=1)
+    return body(model, frame["t_s"].to_numpy(), q, frame["cop_m"].to_numpy(), color, label,
+                frame_t, lw)  # fmt: skip
+
+
+def tracking_panel(frame, robot, frame_t, title: str = "") -> Panel:
+    """Robot (black) and model (green) of a model-tracking trajectory, with both
+    CoPs.  The model is drawn through its recorded joints (ankle, ``model_hip_*``,
+    ``model_head_*``), the robot through its angles; the CoP limits drawn are the
+    robot's real foot."""
+    t = frame["t_s"].to_numpy()
+    idx = np.searchsorted(t, frame_t - 1e-9).clip(0, len(t) - 1)
+    xs = np.stack([np.zeros(len(t)), frame["model_hip_x_m"], frame["model_head_x_m"]], axis=1)
+    zs = np.stack([np.zeros(len(t)), frame["model_hip_z_m"], frame["model_head_z_m"]], axis=1)
+    joints = np.stack([xs[idx], zs[idx]], axis=1)
+    cop = frame["model_cop_m"].to_numpy()[idx]
+    model_body = Body(joints=joints, cop=cop, color=MODEL_GREEN, label="model", lw=5.0)
+    robot_body = frame_body(robot, frame, ROBOT_BLACK, "robot", frame_t, 2.0)
+    return Panel((model_body, robot_body), title)
+
+
+def _model_of(study):
+    from lab.core.models import make_model
+
+    return make_model(study.model.builder, dict(study.model.params))
+
+
+def _outcome(row) -> str:
+    ok = row.get("survived")
+    return "recovered" if ok is True or ok is np.True_ else f"failed: {row.get('failure')}"
+
+
+def _first_rows(table) -> list:
+    """The first row (the study's first disturbance) of each (controller, variant)."""
+    seen, rows = set(), []
+    for _, row in table.iterrows():
+        key = (row["controller"], row["variant"])
+        if key not in seen:
+            seen.add(key)
+            rows.append(row)
+    return rows
+
+
+def study_panels(study, table, store, frame_t, labels=None, titles="{outcome}") -> list[Panel]:
+    """One panel per controller of a grid study, from its stored trajectories.
+    ``labels``: controller -> label (default: the name, and the variant if not
+    default); ``titles``: the panel title, formatted with ``label`` and ``outcome``."""
+    model = _model_of(study)
+    foot = tuple(dict(study.failure)["foot_m"])
+    panels, others = [], iter(OTHER_COLORS * 4)
+    for row in _first_rows(table):
+        name, variant = row["controller"], row["variant"]
+        frame = store.trajectory(row["case_key"]) if row["case_key"] else None
+        if frame is None:
+            continue
+        label = (labels or {}).get(name) or (
+            name if variant == "default" else f"{name} ({variant})"
+        )
+        color = CONTROLLER_COLORS.get(name) or next(others)
+        b = frame_body(model, frame, color, label, frame_t)
+        title = titles.format(label=label, outcome=_outcome(row))
+        panels.append(Panel((b,), title, foot))
+    return panels
+
+
+def animate_study(study, table, store, path, fps=20.0, speed=0.5, t_end=None, title=None,
+                  labels=None, titles="{outcome}") -> Path:  # fmt: skip
+    """A grid study's GIF: one panel per controller at its first disturbance, from the
+    trajectories in ``store`` (the study must keep them: ``[output] trajectories``)."""
+    if study.kind != "grid":
+        raise ValueError(
+            f"study {study.name!r} is a {study.kind} study; animate needs a grid study "
+            "(fixed pushes) or one of the figures " + ", ".join(FIGURES)
+        )
+    t_final = study.simulation.t_final_s if t_end is None else t_end
+    ft = frame_times(t_final, fps, speed)
+    panels = study_panels(study, table, store, ft, labels, titles)
+    if not panels:
+        raise ValueError(
+            f"study {study.name!r} has no stored trajectories to animate: it needs "
+            "[output] trajectories = true"
+        )
+    return write_gif(panels, ft, path, fps, study.title if title is None else title)
+
+
+def fig7(study, table, store, path, fps=20.0, speed=0.5, t_end=3.0) -> Path:
+    """Fig. 7: clqr (light green) and copr (dark blue), 17 N s, side by side (study
+    ``paper-fig9``)."""
+    return animate_study(study, table, store, path, fps, speed, t_end,
+                         "Fig. 7: 17 N s impulse at the torso's middle",
+                         {"clqr": "CLQR", "copr": "CoPR"}, "{label}, {outcome}")  # fmt: skip
+
+
+def fig8(study, table, store, path, fps=20.0, speed=0.5, t_end=3.0) -> Path:
+    """Fig. 8: the CoP regulator, 23 N s (study ``paper-fig5``)."""
+    return animate_study(study, table, store, path, fps, speed, t_end,
+                         "Fig. 8: 23 N s impulse at the torso's middle",
+                         {"copr": "CoPR"}, "{label}, 23 N s")  # fmt: skip
+
+
+def fig15(study, table, store, path, fps=20.0, speed=0.5, t_end=3.0) -> Path:
+    """Fig. 15: model and robot (study ``paper-fig15``; or ``paper-fig13-14``), from
+    the Python study's stored trajectory."""
+    keys = list(table.attrs.get("case_keys") or [])
+    frame = store.trajectory(keys[0]) if keys else None
+    if frame is None:
+        raise ValueError(f"study {study.name!r} has no stored trajectory to animate")
+    ft = frame_times(t_end, fps, speed)
+    panel = tracking_panel(frame, _model_of(study), ft, study.title)
+    return write_gif([panel], ft, path, fps, "green: model CoP, black: robot CoP")
+
+
+def render(target: str, study, table, store, out_dir=OUT_DIR, fps=20.0, speed=0.5,
+           t_end=3.0) -> Path:  # fmt: skip
+    """The GIF of ``target`` (one of :data:`FIGURES`, ``paper-fig7`` ..., or a study)
+    from ``study``'s table and stored trajectories, written to ``out_dir``."""
+    key = figure_key(target)
+    path = Path(out_dir) / f"{Path(key or target).stem}.gif"
     if key == "fig7":
-        return fig7(path, fps, speed, t_end)
+        return fig7(study, table, store, path, fps, speed, t_end)
     if key == "fig8":
-        return fig8(path, fps, speed, t_end)
-    if key in ("fig15", "fig13-14"):
-        study = "paper-fig15" if key == "fig15" else "paper-fig13-14"
-        return fig15(path, fps, speed, t_end, study=study)
-    return animate_study(target, path, fps, speed, t_end)
+        return fig8(study, table, store, path, fps, speed, t_end)
+    if key in ("fig15", "fig13-14") or study.kind == "python":
+        return fig15(study, table, store, path, fps, speed, t_end)
+    return animate_study(study, table, store, path, fps, speed, t_end)

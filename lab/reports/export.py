@@ -141,6 +141,8 @@ def write_study(study, table: pd.DataFrame, folder: Path, stats, store, latex=No
         "notes": list(table.attrs.get("notes") or []),
         "files": files,
     }
+    if "case_key" not in table:  # a Python study: its one case, not in the table
+        manifest["cases"] = plots.case_keys(table)
     (folder / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str) + "\n")
     return folder
 
@@ -151,8 +153,19 @@ def _slug(*parts) -> str:
 
 
 def write_trajectories(table: pd.DataFrame, folder: Path, store) -> list[str]:
-    """One CSV per trial that kept its time series."""
+    """One CSV per trial that kept its time series (a Python study's one row:
+    ``<study>.csv``)."""
     out = []
+    if "case_key" not in table:
+        for key in plots.case_keys(table):
+            frame = store.trajectory(key)
+            if frame is None:
+                continue
+            folder.mkdir(parents=True, exist_ok=True)
+            name = _slug(table.attrs.get("study", "trajectory")) + ".csv"
+            frame.to_csv(folder / name, index=False)
+            out.append(f"trajectories/{name}")
+        return out
     for _, row in table.iterrows():
         key = row.get("case_key")
         if not key:
@@ -168,7 +181,11 @@ def write_trajectories(table: pd.DataFrame, folder: Path, store) -> list[str]:
 
 
 def summary(table: pd.DataFrame, max_rows: int = 12) -> pd.DataFrame:
-    """A short view of a study table for the terminal."""
+    """A short view of a study table for the terminal (a Python study's one row:
+    one line per quantity)."""
+    if "controller" not in table:
+        shown = table.drop(columns=[c for c in ("study",) if c in table]).T.reset_index()
+        return shown.set_axis(["quantity", "value"], axis=1)
     if "max_impulse_Ns" in table:
         cols = [
             "controller",

@@ -7,6 +7,12 @@ Figs. 5, 6 and 9, and a sweep view.
 * ``response`` (Fig. 5): angles, torques, CoP and normal force of each trial.
 * ``compare`` (Fig. 9): the trials at one impulse overlaid, one colour per controller.
 * ``sweep``: peak |CoP| against the impulse, failures marked.
+* ``tracking`` (Figs. 13, 14): a model-tracking trial (a Python study) from its
+  stored trajectory: operating points, tracking errors, both CoPs, the CMs.
+* ``animation`` (Figs. 7, 8, 15): stick-figure GIFs (:mod:`lab.reports.animate`).
+
+Every plot is drawn from the table and the stored trajectories; nothing here
+simulates.
 """
 
 from __future__ import annotations
@@ -203,10 +209,67 @@ def make_plots(study, table: pd.DataFrame, store, folder: Path) -> list[Path]:
     return out
 
 
+TRACKING_POINTS = ("hip_x", "hip_z", "head_x", "head_z")  # the operating points, Eq. (11)
+
+
+def plot_tracking(frame: pd.DataFrame, path: Path, title: str, foot=(-0.1, 0.1)) -> Path:
+    """Figs. 13/14 as one PNG: the operating points of model (dashed) and robot (x,
+    then z), the tracking errors, the two CoPs against the foot, and the CM (robot,
+    model, and the model's desired CM of Eq. 14)."""
+    t = frame["t_s"].to_numpy()
+    col = {c: frame[c].to_numpy() for c in frame.columns}
+    fig, axes = plt.subplots(5, 1, figsize=(7, 11), sharex=True)
+    colors = dict(zip(TRACKING_POINTS, ("C0", "C1", "C2", "C3")))
+    for ax, axis in zip(axes[:2], ("x", "z")):
+        for p in (f"hip_{axis}", f"head_{axis}"):
+            ax.plot(t, col[f"robot_{p}_m"], color=colors[p], label=f"robot {p}")
+            ax.plot(t, col[f"model_{p}_m"], color=colors[p], ls="--", label=f"model {p}")
+        ax.set_ylabel(f"operating point {axis} [m]")
+        ax.legend(ncol=2, fontsize=7)
+    for p in TRACKING_POINTS:
+        axes[2].plot(t, 1e3 * col[f"e_{p}_m"], color=colors[p], label=f"e {p}")
+    axes[2].set_ylabel("P_m - P_r [mm]")
+    axes[2].legend(ncol=4, fontsize=7)
+    ax = axes[3]
+    ax.plot(t, col["cop_m"], color="k", label="robot CoP")
+    ax.plot(t, col["model_cop_m"], color="g", label="model CoP")
+    for edge in foot:
+        ax.axhline(edge, color="r", lw=0.8, ls=":")
+    ax.set_ylabel("CoP [m]")
+    ax.legend(fontsize=8)
+    ax = axes[4]
+    ax.plot(t, col["com_x_m"], color="k", label="robot CM x")
+    ax.plot(t, col["model_com_x_m"], color="g", label="model CM x")
+    ax.plot(t, col["model_cm_des_m"], color="g", ls=":", label="model desired CM (Eq. 14)")
+    ax.set_ylabel("CM x [m]")
+    ax.set_xlabel("t [s]")
+    ax.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def case_keys(table: pd.DataFrame) -> list[str]:
+    """The stored cases behind a table's rows: its ``case_key`` column, or (a Python
+    study's one-row table, whose columns are its summary) ``attrs["case_keys"]``."""
+    if "case_key" in table:
+        return [k for k in table["case_key"] if k]
+    return list(table.attrs.get("case_keys") or [])
+
+
 def _plots_of_kind(kind, study, table, store, folder) -> list[Path]:
     foot = tuple(dict(study.failure)["foot_m"])
     out = []
-    if kind == "bars":
+    if kind == "tracking":
+        for key in case_keys(table):
+            frame = store.trajectory(key)
+            if frame is not None:
+                out.append(plot_tracking(frame, folder / f"{study.name}.png", study.title, foot))
+    elif kind == "bars":
         out.append(plot_bars(table, folder / "max_impulse.png", study.title))
     elif kind == "sweep":
         out.append(plot_sweep(table, folder / "sweep.png", study.title, foot))
@@ -223,7 +286,9 @@ def _plots_of_kind(kind, study, table, store, folder) -> list[Path]:
         from lab.reports import animate
 
         t_end = min(3.0, study.simulation.t_final_s)
-        out.append(animate.animate_study(study.path, folder / f"{study.name}.gif", t_end=t_end))
+        path = animate.animate_study(study, table, store, folder / f"{study.name}.gif", t_end=t_end)
+        if path is not None:
+            out.append(path)
     elif kind == "push_map":
         out += _push_maps(study, table, folder)
     elif kind == "ranking":
@@ -268,9 +333,7 @@ def _push_maps(study, table: pd.DataFrame, folder: Path) -> list[Path]:
         name = _slug(
             "push_map", f"link{link}", f"at{at:g}", "fwd" if sign > 0 else "back", *key[3:]
         )
-        out.append(
-            plot_push_map(g, folder / f"{name}.png", model, f"{study.name}: {where}")
-        )
+        out.append(plot_push_map(g, folder / f"{name}.png", model, f"{study.name}: {where}"))
     return out
 
 

@@ -1,0 +1,137 @@
+"""Python studies: studies the TOML schema cannot express, run by the same engine.
+
+A Python study is a module of ``studies/`` with
+
+* ``STUDIES``: ``{name: {"title": ..., ...}}``, the studies it defines;
+* ``COLUMNS``: the keys of a summary, in table order;
+* ``MODEL``: the builder of :mod:`lab.core.models` its trajectories are of (the
+  reports draw its stick figures with it), ``FOOT_M``: the foot they draw;
+* ``run(name, **variant) -> {"summary": {...}, "trajectory": Trajectory, ...}``.
+
+The engine plans one case per study (kind ``"python"``: module, study, variant,
+code fingerprint), a worker calls ``run`` (:func:`lab.engine.cases.run_case`), the store
+keeps the summary and the trajectory frame, and the table is one row, ``study`` and
+the summary in ``COLUMNS`` order, built from the stored result only.  So a Python
+study resumes from the store, has a manifest and is reported like a TOML study.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, field
+
+import pandas as pd
+
+from lab.core.paper import ROOT
+from lab.engine import study as S
+
+# name -> the module of ``studies/`` that defines it
+PY_STUDIES = {
+    "paper-fig13-14": "studies.model_tracking",
+    "paper-fig15": "studies.model_tracking",
+}
+# [s] trajectory frames every record (1 ms): the tracking figures resolve the robot's
+# CoP excursion, which lasts a few tenths of a second.
+TRAJECTORY_DT_S = 1e-3
+
+
+@dataclass(frozen=True)
+class PythonStudy:
+    """A study run by a module's ``run(name, **variant)``."""
+
+    name: str
+    title: str
+    module: str
+    model: S.ModelSpec
+    failure: S.Params = (("foot_m", (-0.1, 0.1)),)  # the real foot the reports draw
+    variant: S.Params = ()  # keywords of run(); () is the paper's reading
+    output: S.OutputSpec = field(
+        default_factory=lambda: S.OutputSpec(
+            trajectories=True, trajectory_dt_s=TRAJECTORY_DT_S, plots=("tracking",)
+        )
+    )
+    description: str = ""
+
+    kind = "python"
+
+    @property
+    def path(self) -> str:
+        return str(ROOT / (self.module.replace(".", "/") + ".py"))
+
+    def as_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "title": self.title,
+            "kind": self.kind,
+            "module": self.module,
+            "model": {"builder": self.model.builder, "params": S.params_dict(self.model.params)},
+            "variant": S.params_dict(self.variant),
+            "failure": S.params_dict(self.failure),
+            "output": {
+                "trajectories": self.output.trajectories,
+                "trajectory_dt_s": self.output.trajectory_dt_s,
+                "latex": self.output.latex,
+                "plots": list(self.output.plots),
+            },
+        }
+
+
+def available() -> list[str]:
+    return sorted(PY_STUDIES)
+
+
+def load(name: str) -> PythonStudy:
+    """The Python study ``name`` (one of :data:`PY_STUDIES`)."""
+    if name not in PY_STUDIES:
+        raise ValueError(f"python study = {name!r} is not defined; available: {available()}")
+    mod = importlib.import_module(PY_STUDIES[name])
+    spec = mod.STUDIES[name]
+    return PythonStudy(
+        name=name,
+        title=spec["title"],
+        module=PY_STUDIES[name],
+        model=S.ModelSpec(mod.MODEL),
+        failure=(("foot_m", tuple(float(x) for x in mod.FOOT_M)),),
+        description=(mod.__doc__ or "").strip().splitlines()[0],
+    )
+
+
+def load_any(name_or_path) -> S.Study | PythonStudy:
+    """A study object, a Python study's name, or a TOML study's name or path."""
+    if isinstance(name_or_path, (S.Study, PythonStudy)):
+        return name_or_path
+    if isinstance(name_or_path, str) and name_or_path in PY_STUDIES:
+        return load(name_or_path)
+    return S.load(name_or_path)
+
+
+def case_desc(study: PythonStudy, fingerprint: str) -> dict:
+    return {
+        "kind": "python",
+        "module": study.module,
+        "study": study.name,
+        "variant": S.params_dict(study.variant),
+        "trajectory_dt_s": study.output.trajectory_dt_s if study.output.trajectories else None,
+        "code": fingerprint,
+    }
+
+
+def table(study: PythonStudy, rec: dict | None) -> pd.DataFrame:
+    """One row: ``study`` and the stored summary in the module's ``COLUMNS`` order
+    (keys it does not list follow, sorted); an errored case gives ``error``."""
+    row = {"study": study.name}
+    if rec is not None and rec["status"] == "ok":
+        result = rec["result"]
+        order = list(importlib.import_module(study.module).COLUMNS)
+        order += sorted(set(result) - set(order))
+        row.update({k: result[k] for k in order if k in result})
+    else:
+        first = ((rec or {}).get("error") or "not run").splitlines()[0]
+        row.update(recovered=False, error=first)
+    df = pd.DataFrame([row])
+    df.attrs["notes"] = []
+    df.attrs["study"] = study.name
+    df.attrs["case_keys"] = [rec["key"]] if rec is not None else []
+    if rec is not None and rec["status"] != "ok":
+        df.attrs["errors"] = 1
+    return df
