@@ -4,8 +4,8 @@ torque is shared out knowing where the CoP will be and how far each joint may go
 The paper's regulator (:mod:`controllers.copr`) computes ``tau_d`` (Eq. 6) as if the
 foot were unbounded and then clamps only the CoP (Eq. 5 at ``tau_d``, clamped into the
 foot: ``CoP^d``).  Once the CoP sits at the toe, the CM deceleration that ``tau_d``
-asked for is lost, and nothing keeps the hip short of its range: at 23.7 N s copr
-folds past pi/2 (the README's Fig. 6 table).  The recoverability bound
+asked for is lost, and nothing keeps the hip short of its range: near its limit copr
+folds past pi/2 (the README's Fig. 6 table has the impulse).  The recoverability bound
 (:mod:`lab.analysis.bound`) shows what is possible instead: the hip swings to its limit, parks
 there while the ankle holds the CoP at the toe, and unfolds once the CM is back.
 This variant keeps every term of Eqs. (2)-(10) and changes only the torque handed to
@@ -29,7 +29,8 @@ change of the torque that meets its equalities:
    ``CoP^d`` and those accelerations (``M^-1 (tau - N)``, rows ``i >= 1``).
 3. **Stay inside the friction cone** (only with ``friction``, the ground's Coulomb
    coefficient).  The paper's foot does not slip, and neither does the Fig. 6 rule,
-   but steps 1-2 lean on the ground: at 25.3 N s they need ``|f_t| / F`` up to 2.
+   but steps 1-2 lean on the ground: near their limit they need ``|f_t| / F`` well above
+1 (docs/layers.md has the number).
    Where ``|f_t| > mu F``, ``mu = friction (1 - friction_margin)``, the torque is the
    nearest one with the CoP at ``CoP^d`` and ``f_t = +-mu F`` (both forces are affine
    in the torque, Eqs. 3 and 5); contact comes before the joint-range guard.
@@ -40,8 +41,8 @@ change of the torque that meets its equalities:
 ``k_guard = 0`` drops step 2 and ``keep_cm_accel = False`` drops step 1 (the ablations
 in the README).  Every other parameter is copr's (Table I by default) and is passed
 on unchanged; :func:`controllers.parameters` lists them.  The law is a continuous
-CasADi expression, so it compiles into the rollout like copr (62 against 55 ms for
-a 5 s trial, ``balance-lab bench``).
+CasADi expression, so it compiles into the rollout like copr (``balance-lab bench``
+times both).
 """
 
 from __future__ import annotations

@@ -18,8 +18,8 @@ nonlinear dynamics can recover.  This controller plans such a history online:
   foot and the other joints clipped to ``torque_limit_Nm``;
 * after the end time it is ``lqr_sat`` again.
 
-The NLP solve is not real time here (0.2 s to 11 s of wall time per plan on the lab's
-machine); the simulator does not charge solve time to the robot.  ``info`` records
+The NLP solve is not real time here (docs/layers.md has the wall times per plan on
+the lab's machine); the simulator does not charge solve time to the robot.  ``info`` records
 each sample's solve time and solver success so that a study can show them.
 """
 
