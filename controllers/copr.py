@@ -34,7 +34,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from controllers.base import Law, split_state
+from controllers.base import ContinuousController, Law, split_state
 from controllers.lqr import lqr_gain
 from controllers.registry import register
 from lab.core.params import check_foot
@@ -49,7 +49,7 @@ def _pinv_row(r):
 
 
 @register("copr")
-class CoPRegulator:
+class CoPRegulator(ContinuousController):
     """Integral CoP regulator, Table I's gains by default."""
 
     kind = "continuous"

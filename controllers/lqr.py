@@ -6,7 +6,7 @@ import casadi as ca
 import control
 import numpy as np
 
-from controllers.base import Law
+from controllers.base import ContinuousController, Law
 from controllers.registry import register
 
 # Section III, Fig. 4: the paper's manually chosen weights.
@@ -46,7 +46,7 @@ def lqr_gain(model, Q=None, R=None) -> np.ndarray:
 
 
 @register("lqr")
-class LQR:
+class LQR(ContinuousController):
     """Eq. (2) with no constraint handling: the CoP goes where the torques send it."""
 
     kind = "continuous"

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controllers.base import Command
+from controllers.base import Command, SampledController
 from controllers.lqr import lqr_gain
 from controllers.registry import register
 from lab.core.params import HIP_TORQUE_LIMIT_NM
@@ -35,7 +35,7 @@ from lab.trajopt.planner import RecoveryPlanner, plan_torque, tracking_function
 
 
 @register("nmpc")
-class RecoveryNMPC:
+class RecoveryNMPC(SampledController):
     """Shrinking-horizon nonlinear recovery planner with computed-torque tracking."""
 
     kind = "sampled"

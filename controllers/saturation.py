@@ -12,12 +12,12 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from controllers.base import Command, Law, split_state
+from controllers.base import Command, Controller, Law, split_state
 from controllers.registry import make, register
 from lab.core.params import check_foot
 
 
-class AnkleSaturation:
+class AnkleSaturation(Controller):
     """Wraps ``inner`` (continuous or sampled) and clamps ``tau[0]`` into the foot."""
 
     def __init__(self, inner, foot_m=(-0.1, 0.1)):

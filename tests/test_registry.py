@@ -9,6 +9,7 @@ import pytest
 import controllers
 import lab
 from controllers import registry
+from controllers.base import Controller
 
 README = Path(__file__).parents[1] / "README.md"
 PAPER_CONTROLLERS = {"lqr", "lqr_sat", "clqr", "copr"}
@@ -30,8 +31,10 @@ def test_every_controller_balances_a_5Ns_push_deterministically(name, models):
     model = models.setdefault(key, controllers.default_model(name))
     ctrl = controllers.make(name, model)
     assert ctrl.kind in ("continuous", "sampled")
-    # a controller may need its own start state and criteria (the biped's bent knees)
-    trial = getattr(ctrl, "default_trial", dict)()
+    # a controller may need its own start state and criteria (the biped's bent knees);
+    # the protocol declares default_trial (None: the lab's defaults suit it)
+    assert isinstance(ctrl, Controller), f"{name}: subclass its protocol (controllers.base)"
+    trial = ctrl.default_trial() or {}
     a = lab.simulate(model, ctrl, lab.Impulse(5.0), **trial)
     assert a.recovered, f"{name}: {a.failure} {a.failure_detail}"
     b = lab.simulate(model, ctrl, lab.Impulse(5.0), **trial)
