@@ -325,3 +325,25 @@ def test_paper_fig15_through_the_engine_is_the_direct_run_bit_for_bit(fig15, tmp
     again, stats = lab.run_studies(["paper-fig15"], out=out, jobs=1, write=False)
     assert (stats.computed, stats.from_store) == (0, 1)
     assert again["paper-fig15"].equals(table)
+
+
+def test_a_python_study_that_fails_is_an_error_row_not_a_traceback(tmp_path):
+    """A run() that raises (here: a variant keyword no one takes) is recorded
+    by the worker; the table says so in its error column and the run goes on."""
+    from dataclasses import replace
+
+    from lab.engine import python_study as P
+
+    st = replace(P.load("paper-fig15"), variant=(("no_such_keyword", 1),))
+    tables, stats = lab.run_studies([st], out=tmp_path, jobs=1, write=False)
+    row = tables["paper-fig15"].iloc[0]
+    assert stats.errors == 1 and not row["recovered"]
+    # trial() passes unknown keywords on to the controller, whose registry refuses them
+    assert row["error"].startswith("ValueError") and "no_such_keyword" in row["error"]
+
+
+def test_an_unknown_study_name_lists_the_python_studies_too():
+    from lab.engine import python_study as P
+
+    with pytest.raises(ValueError, match=r"Python studies: paper-fig13-14, paper-fig15"):
+        P.load_any("paper-fig99")

@@ -28,7 +28,7 @@ def _list(args) -> int:
         flag = f"  [needs {', '.join(missing)}: not registered]" if missing else ""
         print(f"  {n:<{width}}  {st.kind:<6}  {st.title}{flag}")
     for n in P.available():
-        print(f"  {n:<{width}}  python  {P.PY_STUDIES[n]}")
+        print(f"  {n:<{width}}  python  {P.load(n).title}  ({P.PY_STUDIES[n]})")
     print("controllers:")
     for name in controllers.available():
         params = ", ".join(f"{k}={v!r}" for k, v in controllers.parameters(name).items())

@@ -102,7 +102,12 @@ def load_any(name_or_path) -> S.Study | PythonStudy:
         return name_or_path
     if isinstance(name_or_path, str) and name_or_path in PY_STUDIES:
         return load(name_or_path)
-    return S.load(name_or_path)
+    try:
+        return S.load(name_or_path)
+    except ValueError as err:
+        if "is not defined" in str(err):  # a name: say which Python studies there are
+            raise ValueError(f"{err}; Python studies: {', '.join(available())}") from None
+        raise
 
 
 def case_desc(study: PythonStudy, fingerprint: str) -> dict:
