@@ -146,20 +146,35 @@ def test_a_grid_study_is_drawn_from_its_stored_frames(tmp_path, no_simulation):
     st = S.load("paper-fig9")
     table = pd.DataFrame(
         [
-            {"controller": "clqr", "variant": "lookahead 1.0 s", "case_key": "a",
-             "survived": True, "failure": ""},
-            {"controller": "clqr", "variant": "lookahead 1.0 s", "case_key": "x",
-             "survived": True, "failure": ""},
-            {"controller": "copr", "variant": "default", "case_key": "b",
-             "survived": False, "failure": "cop"},
+            {
+                "controller": "clqr",
+                "variant": "lookahead 1.0 s",
+                "case_key": "a",
+                "survived": True,
+                "failure": "",
+            },
+            {
+                "controller": "clqr",
+                "variant": "lookahead 1.0 s",
+                "case_key": "x",
+                "survived": True,
+                "failure": "",
+            },
+            {
+                "controller": "copr",
+                "variant": "default",
+                "case_key": "b",
+                "survived": False,
+                "failure": "cop",
+            },
         ]
-    )  # fmt: skip
+    )
     store = FakeStore({"a": pose_frame(Q, COP), "b": pose_frame(-Q, COP)})
     ft = np.arange(4) * 0.1
     panels = A.study_panels(st, table, store, ft, {"clqr": "CLQR"}, "{label}, {outcome}")
     assert [p.title for p in panels] == ["CLQR, recovered", "copr, failed: cop"]
     assert [p.bodies[0].color for p in panels] == [A.LIGHT_GREEN, A.DARK_BLUE]
-    for k in range(4):
+    for k in range(4):  # 1e-12: sin and cos of the same angles, rounding only
         np.testing.assert_allclose(panels[0].bodies[0].joints[k], hand_joints(Q[k]), atol=1e-12)
         np.testing.assert_allclose(panels[1].bodies[0].joints[k], hand_joints(-Q[k]), atol=1e-12)
     path = A.fig7(st, table, store, tmp_path / "fig7.gif", fps=10, speed=1.0, t_end=0.3)
@@ -170,8 +185,17 @@ def test_a_study_without_stored_trajectories_is_a_clear_error(tmp_path, no_simul
     from lab.engine import study as S
 
     st = S.load("paper-fig9")
-    table = pd.DataFrame([{"controller": "copr", "variant": "default", "case_key": "",
-                           "survived": True, "failure": ""}])  # fmt: skip
+    table = pd.DataFrame(
+        [
+            {
+                "controller": "copr",
+                "variant": "default",
+                "case_key": "",
+                "survived": True,
+                "failure": "",
+            }
+        ]
+    )
     with pytest.raises(ValueError, match=r"trajectories = true"):
         A.animate_study(st, table, FakeStore({}), tmp_path / "x.gif")
 
@@ -183,14 +207,21 @@ def test_tracking_panel_draws_the_recorded_model_joints(no_simulation):
     q = np.array([[0.3, -0.6, 0.3], [0.25, -0.62, 0.4]])
     hip = np.array([[0.01, 0.9], [0.02, 0.91]])
     head = np.array([[0.03, 1.6], [0.05, 1.61]])
-    frame = pose_frame(q, np.array([0.01, 0.12]), model_hip_x_m=hip[:, 0],
-                       model_hip_z_m=hip[:, 1], model_head_x_m=head[:, 0],
-                       model_head_z_m=head[:, 1], model_cop_m=np.array([0.0, 0.0999]))  # fmt: skip
+    frame = pose_frame(
+        q,
+        np.array([0.01, 0.12]),
+        model_hip_x_m=hip[:, 0],
+        model_hip_z_m=hip[:, 1],
+        model_head_x_m=head[:, 0],
+        model_head_z_m=head[:, 1],
+        model_cop_m=np.array([0.0, 0.0999]),
+    )
     panel = A.tracking_panel(frame, biped, np.array([0.0, 0.1]), "t")
     model, robot = panel.bodies
     for k in range(2):
-        np.testing.assert_array_equal(model.joints[k], [[0, hip[k, 0], head[k, 0]],
-                                                        [0, hip[k, 1], head[k, 1]]])  # fmt: skip
+        np.testing.assert_array_equal(
+            model.joints[k], [[0, hip[k, 0], head[k, 0]], [0, hip[k, 1], head[k, 1]]]
+        )
         np.testing.assert_allclose(robot.joints[k], biped.joints(q[k]), atol=0)  # same function
     assert A.on_edge(model.cop).tolist() == [False, True]
     assert A.on_edge(robot.cop).tolist() == [False, True]

@@ -199,8 +199,9 @@ def frame_body(model, frame, color, label, frame_t, lw=3.0) -> Body:
     """A :class:`Body` of ``model`` from a stored trajectory frame (``t_s``,
     ``q<i>_rad``, ``cop_m``)."""
     q = np.stack([frame[f"q{i}_rad"].to_numpy() for i in range(model.nq)], axis=1)
-    return body(model, frame["t_s"].to_numpy(), q, frame["cop_m"].to_numpy(), color, label,
-                frame_t, lw)  # fmt: skip
+    return body(
+        model, frame["t_s"].to_numpy(), q, frame["cop_m"].to_numpy(), color, label, frame_t, lw
+    )
 
 
 def tracking_panel(frame, robot, frame_t, title: str = "") -> Panel:
@@ -263,8 +264,18 @@ def study_panels(study, table, store, frame_t, labels=None, titles="{outcome}") 
     return panels
 
 
-def animate_study(study, table, store, path, fps=20.0, speed=0.5, t_end=None, title=None,
-                  labels=None, titles="{outcome}") -> Path:  # fmt: skip
+def animate_study(
+    study,
+    table,
+    store,
+    path,
+    fps=20.0,
+    speed=0.5,
+    t_end=None,
+    title=None,
+    labels=None,
+    titles="{outcome}",
+) -> Path:
     """A grid study's GIF: one panel per controller at its first disturbance, from the
     trajectories in ``store`` (the study must keep them: ``[output] trajectories``)."""
     if study.kind != "grid":
@@ -286,16 +297,34 @@ def animate_study(study, table, store, path, fps=20.0, speed=0.5, t_end=None, ti
 def fig7(study, table, store, path, fps=20.0, speed=0.5, t_end=3.0) -> Path:
     """Fig. 7: clqr (light green) and copr (dark blue), 17 N s, side by side (study
     ``paper-fig9``)."""
-    return animate_study(study, table, store, path, fps, speed, t_end,
-                         "Fig. 7: 17 N s impulse at the torso's middle",
-                         {"clqr": "CLQR", "copr": "CoPR"}, "{label}, {outcome}")  # fmt: skip
+    return animate_study(
+        study,
+        table,
+        store,
+        path,
+        fps,
+        speed,
+        t_end,
+        "Fig. 7: 17 N s impulse at the torso's middle",
+        {"clqr": "CLQR", "copr": "CoPR"},
+        "{label}, {outcome}",
+    )
 
 
 def fig8(study, table, store, path, fps=20.0, speed=0.5, t_end=3.0) -> Path:
     """Fig. 8: the CoP regulator, 23 N s (study ``paper-fig5``)."""
-    return animate_study(study, table, store, path, fps, speed, t_end,
-                         "Fig. 8: 23 N s impulse at the torso's middle",
-                         {"copr": "CoPR"}, "{label}, 23 N s")  # fmt: skip
+    return animate_study(
+        study,
+        table,
+        store,
+        path,
+        fps,
+        speed,
+        t_end,
+        "Fig. 8: 23 N s impulse at the torso's middle",
+        {"copr": "CoPR"},
+        "{label}, 23 N s",
+    )
 
 
 def fig15(study, table, store, path, fps=20.0, speed=0.5, t_end=3.0) -> Path:
@@ -310,8 +339,9 @@ def fig15(study, table, store, path, fps=20.0, speed=0.5, t_end=3.0) -> Path:
     return write_gif([panel], ft, path, fps, "green: model CoP, black: robot CoP")
 
 
-def render(target: str, study, table, store, out_dir=OUT_DIR, fps=20.0, speed=0.5,
-           t_end=3.0) -> Path:  # fmt: skip
+def render(
+    target: str, study, table, store, out_dir=OUT_DIR, fps=20.0, speed=0.5, t_end=3.0
+) -> Path:
     """The GIF of ``target`` (one of :data:`FIGURES`, ``paper-fig7`` ..., or a study)
     from ``study``'s table and stored trajectories, written to ``out_dir``."""
     key = figure_key(target)
