@@ -6,7 +6,9 @@ driving process stores every result as it arrives (:class:`lab.engine.store.Stor
 a killed run resumes without redoing finished cases, and builds the tidy tables
 (:mod:`lab.engine.table`) from the stored results only, so a resumed, a repeated and a
 distributed run give the same table.  Searches advance by :mod:`lab.engine.search`.
-Writing the tables and plots is the caller's step (:mod:`lab.run`).
+A Python study (:mod:`lab.engine.python_study`) is one case of its own kind, run and
+stored the same way.  Writing the tables and plots is the caller's step
+(:mod:`lab.run`).
 """
 
 from __future__ import annotations
