@@ -18,8 +18,8 @@ nonlinear dynamics can recover.  This controller plans such a history online:
   foot and the other joints clipped to ``torque_limit_Nm``;
 * after the end time it is ``lqr_sat`` again.
 
-The NLP solve is not real time here (0.2 s to 11 s of wall time per plan on the lab's
-machine); the simulator does not charge solve time to the robot.  ``info`` records
+The NLP solve is not real time here (docs/layers.md has the wall times per plan on
+the lab's machine); the simulator does not charge solve time to the robot.  ``info`` records
 each sample's solve time and solver success so that a study can show them.
 """
 
@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controllers.base import Command
+from controllers.base import Command, SampledController
 from controllers.lqr import lqr_gain
 from controllers.registry import register
 from lab.core.params import HIP_TORQUE_LIMIT_NM
@@ -35,7 +35,7 @@ from lab.trajopt.planner import RecoveryPlanner, plan_torque, tracking_function
 
 
 @register("nmpc")
-class RecoveryNMPC:
+class RecoveryNMPC(SampledController):
     """Shrinking-horizon nonlinear recovery planner with computed-torque tracking."""
 
     kind = "sampled"

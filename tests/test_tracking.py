@@ -9,6 +9,7 @@ import math
 
 import casadi as ca
 import numpy as np
+import pandas as pd
 import pytest
 
 import controllers
@@ -272,3 +273,77 @@ def test_default_trial_starts_bent_and_survives_a_small_push(robot):
     tr = lab.simulate(robot, ctrl, lab.Impulse(5.0), **ctrl.default_trial())
     assert tr.recovered, tr.failure_detail
     assert abs(tr.com[-1, 0]) < 1e-3  # CM_TOL_M: over the ankle
+
+
+def test_upright_rest_is_refused_naming_default_trial(robot):
+    """Straight knees: the z rows of J_r vanish (an analytic fact: hip and head sit
+    at their highest, dz/dq = 0), so cond(J_r) is infinite and Eq. (15) has no torque.
+    The trial must stop with a ValueError that says where to start, not report a CoP
+    of rounding noise as a "cop" failure."""
+    ctrl = controllers.make("tracking", robot)
+    J = operating_jacobian(robot, np.zeros(3))
+    np.testing.assert_allclose(J[[1, 3]], 0.0, atol=1e-12)  # z rows: rounding only
+    with pytest.raises(ValueError, match=r"ctrl\.default_trial\(\)") as err:
+        lab.simulate(robot, ctrl, lab.Impulse(5.0), t_final=0.1)
+    assert "x0 = [0.0, 0.0, 0.0]" in str(err.value)
+    # a bent knee of 0.3 rad is far from singular: it starts (and here survives 0.5 s)
+    x0 = np.array([0.15, -0.3, 0.15, 0.0, 0.0, 0.0])
+    ctrl.check_start(x0)
+
+
+def test_default_trial_is_declared_by_the_protocol(robot):
+    """The controller protocol gives every controller that subclasses it a
+    default_trial (None: the lab's defaults suit it); tracking overrides it."""
+    from controllers.base import Controller
+
+    assert Controller.default_trial(object()) is None
+    ctrl = controllers.make("tracking", robot)
+    assert isinstance(ctrl, Controller)
+    assert type(ctrl).default_trial is not Controller.default_trial
+    assert set(ctrl.default_trial()) == {"x0", "criteria"}
+
+
+def test_paper_fig15_through_the_engine_is_the_direct_run_bit_for_bit(fig15, tmp_path):
+    """lab.run_study("paper-fig15") runs the study in a worker, stores its summary
+    and trajectory, and tabulates the stored result: the table is the direct call's
+    summary, value for value (the store's JSON keeps floats exactly), in COLUMNS
+    order; running again computes nothing."""
+    out = tmp_path / "results"
+    tables, stats = lab.run_studies(["paper-fig15"], out=out, jobs=1)
+    table = tables["paper-fig15"]
+    assert stats.computed == 1
+    assert list(table.columns) == ["study", *mt.COLUMNS]
+    assert list(fig15["summary"]) == list(mt.COLUMNS)  # COLUMNS is metrics' own order
+    for k, v in fig15["summary"].items():
+        got = table.iloc[0][k]
+        assert got == v or (isinstance(v, float) and math.isnan(v) and math.isnan(got)), k
+    folder = out / "paper-fig15"
+    for f in ("table.csv", "table.md", "manifest.json", "paper-fig15.png"):
+        assert (folder / f).exists(), f
+    frame = pd.read_csv(folder / "trajectories" / "paper-fig15.csv")
+    np.testing.assert_array_equal(frame["cop_m"], fig15["trajectory"].cop)  # every record
+    again, stats = lab.run_studies(["paper-fig15"], out=out, jobs=1, write=False)
+    assert (stats.computed, stats.from_store) == (0, 1)
+    assert again["paper-fig15"].equals(table)
+
+
+def test_a_python_study_that_fails_is_an_error_row_not_a_traceback(tmp_path):
+    """A run() that raises (here: a variant keyword no one takes) is recorded
+    by the worker; the table says so in its error column and the run goes on."""
+    from dataclasses import replace
+
+    from lab.engine import python_study as P
+
+    st = replace(P.load("paper-fig15"), variant=(("no_such_keyword", 1),))
+    tables, stats = lab.run_studies([st], out=tmp_path, jobs=1, write=False)
+    row = tables["paper-fig15"].iloc[0]
+    assert stats.errors == 1 and not row["recovered"]
+    # trial() passes unknown keywords on to the controller, whose registry refuses them
+    assert row["error"].startswith("ValueError") and "no_such_keyword" in row["error"]
+
+
+def test_an_unknown_study_name_lists_the_python_studies_too():
+    from lab.engine import python_study as P
+
+    with pytest.raises(ValueError, match=r"Python studies: paper-fig13-14, paper-fig15"):
+        P.load_any("paper-fig99")
