@@ -2,13 +2,26 @@
 
 >>> import controllers, lab
 >>> ctrl = controllers.make("copr", lab.double_pendulum(), k_CoP=100)
+
+Controllers from outside the lab are plug-ins (:mod:`controllers.registry`).
 """
 
 from controllers.base import Command, ContinuousController, Law, SampledController
-from controllers.registry import available, default_model, make, parameters, register
+from controllers.registry import (
+    available,
+    default_model,
+    load_entry_points,
+    load_plugins,
+    make,
+    parameters,
+    register,
+)
 
-# Importing the modules fills the registry.
+# Importing the modules fills the registry: first the lab's own controllers...
 from controllers import lqr, saturation, copr, copr_hip, tracking, clqr, nmpc  # noqa: E402,F401  isort: skip
+
+# ...then the installed plug-ins (entry-point group ``balance_lab.controllers``).
+load_entry_points()
 
 __all__ = [
     "Command",
@@ -17,6 +30,8 @@ __all__ = [
     "SampledController",
     "available",
     "default_model",
+    "load_entry_points",
+    "load_plugins",
     "make",
     "parameters",
     "register",

@@ -3,6 +3,16 @@
 A factory is a class or function taking ``(model, **params)``.  ``make`` checks the
 parameter names against the factory's signature, so a misspelt gain is an error
 that lists what is allowed, never silently ignored.
+
+Controllers from outside the lab are plug-ins, imported once per process:
+
+- installed packages declare the entry-point group ``balance_lab.controllers``
+  (``name = "package.module"``: importing the module registers its controllers;
+  ``name = "package.module:Factory"``: the factory is registered as ``name``), loaded by
+  :func:`load_entry_points` when :mod:`controllers` is imported;
+- a module name or a ``.py`` file given by a study (``[study] plugins``) or by the CLI
+  (``--plugin``) is imported by :func:`load_plugins`, in the driver and in every worker
+  (the list travels in each case description).
 """
 
 from __future__ import annotations
@@ -11,6 +21,7 @@ import inspect
 from collections.abc import Callable
 
 from lab.core.models import MODEL_PARAMS, make_model
+from lab.core.plugins import is_plugin_file, load_plugins, resolve_plugin  # noqa: F401
 
 _REGISTRY: dict[str, Callable] = {}
 _DEFAULT_MODEL: dict[str, str] = {}
@@ -31,13 +42,23 @@ def register(name: str, *, default_model: str = "double_pendulum"):
         )
 
     def deco(factory):
-        if name in _REGISTRY and _REGISTRY[name] is not factory:
-            raise ValueError(f"controller name {name!r} is already registered")
+        old = _REGISTRY.get(name)
+        if old is not None and old is not factory and _origin(old) != _origin(factory):
+            raise ValueError(
+                f"controller name {name!r} is already registered (by {'.'.join(_origin(old))})"
+            )
         _REGISTRY[name] = factory
         _DEFAULT_MODEL[name] = default_model
         return factory
 
     return deco
+
+
+def _origin(factory) -> tuple[str, str]:
+    """(module, qualified name): a plug-in file imported again (another copy of it, or
+    an edited one) replaces its own controllers; another module taking the name is an
+    error."""
+    return (getattr(factory, "__module__", "?"), getattr(factory, "__qualname__", "?"))
 
 
 def default_model(name: str):
@@ -99,3 +120,34 @@ def make(name: str, model, **params):
         except AttributeError:
             pass
     return ctrl
+
+
+# --- plug-ins ------------------------------------------------------------------------
+
+ENTRY_POINT_GROUP = "balance_lab.controllers"
+_ENTRY_POINTS_LOADED = False
+
+
+def load_entry_points() -> list[str]:
+    """Load the installed plug-ins of the entry-point group ``balance_lab.controllers``
+    (once per process); return their names.  One that fails to load is a
+    ``ValueError`` naming the entry point, its module and the reason."""
+    global _ENTRY_POINTS_LOADED
+    if _ENTRY_POINTS_LOADED:
+        return []
+    from importlib.metadata import entry_points
+
+    names = []
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            obj = ep.load()
+        except Exception as err:  # noqa: BLE001 - any failure of foreign code is reported
+            raise ValueError(
+                f"plugin {ep.value!r} (entry point {ep.name!r} of {ENTRY_POINT_GROUP}) failed "
+                f"to import: {type(err).__name__}: {err}"
+            ) from None
+        if callable(obj) and not inspect.ismodule(obj) and ep.name not in _REGISTRY:
+            register(ep.name)(obj)
+        names.append(ep.name)
+    _ENTRY_POINTS_LOADED = True  # only when all loaded: a broken plug-in fails every time
+    return names

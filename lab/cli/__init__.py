@@ -1,7 +1,8 @@
 """The ``balance-lab`` command (also ``python -m lab``).
 
     balance-lab run [STUDY ...]          the declared studies (default: every paper-*)
-    balance-lab list                     studies and controllers
+    balance-lab list [--studies DIR]     studies (shipped and in DIR) and controllers
+    balance-lab new-study NAME           a commented study template, NAME.toml
     balance-lab max-impulse CONTROLLER   one controller's largest survivable impulse
     balance-lab bench                    benchmarks
 

@@ -1,4 +1,4 @@
-"""``balance-lab run``, ``list`` and ``max-impulse``: the declared studies."""
+"""``balance-lab run``, ``list``, ``max-impulse`` and ``new-study``: the declared studies."""
 
 from __future__ import annotations
 
@@ -10,17 +10,31 @@ from lab.core.models import parse_assignments, parse_model
 
 
 def _list(args) -> int:
+    from pathlib import Path
+
     import controllers
     from lab.engine import study as S
 
-    print("studies:")
-    names = S.available()
-    width = max((len(n) for n in names), default=0)
-    registered = set(controllers.available())
-    for n in names:
+    controllers.load_plugins(args.plugin or ())
+    entries = [(n, n) for n in S.available()]  # (label, what S.load takes)
+    for folder in args.studies or ():
+        d = Path(folder)
+        if not d.is_dir():
+            raise ValueError(f"--studies = {folder!r} is not allowed: it must be a folder")
+        entries += [(str(p), p) for p in sorted(d.glob("*.toml"))]
+    loaded = []
+    for label, src in entries:
         try:
-            st = S.load(n)
+            st = S.load(src)
+            controllers.load_plugins(st.plugins)
+            loaded.append((label, st, None))
         except ValueError as err:
+            loaded.append((label, None, err))
+    print("studies:")
+    width = max((len(n) for n, _, _ in loaded), default=0)
+    registered = set(controllers.available())
+    for n, st, err in loaded:
+        if st is None:
             print(f"  {n:<{width}}  (invalid: {err})")
             continue
         missing = sorted({c.name for c in st.controllers} - registered)
@@ -74,10 +88,22 @@ def _run_python_study(name: str, out: str) -> None:
     print(f"-> {folder}/")
 
 
+def _cli_plugins(args) -> tuple[str, ...]:
+    """``--plugin`` values, imported here and resolved (paths made absolute) so that
+    they can travel to the workers in every case description."""
+    import controllers
+
+    return tuple(controllers.load_plugins(args.plugin or ()))
+
+
 def _run(args) -> int:
+    import dataclasses
+
     from lab import run
     from lab.engine import study as S
     from lab.reports import export
+
+    plugins = _cli_plugins(args)
 
     names = args.studies or [n for n in S.available() if n.startswith("paper-")] + sorted(
         PY_STUDIES
@@ -88,6 +114,9 @@ def _run(args) -> int:
     for n in names:
         try:
             st = S.load(n)
+            if plugins:
+                extra = tuple(p for p in plugins if p not in st.plugins)
+                st = dataclasses.replace(st, plugins=st.plugins + extra)
             S.check_runnable(st)
             studies.append(st)
         except ValueError as err:
@@ -137,7 +166,8 @@ def _max_impulse(args) -> int:
         "study": {
             "name": f"max-impulse-{args.controller}",
             "title": f"largest survivable impulse of {args.controller}",
-        },
+        }
+        | ({"plugins": list(_cli_plugins(args))} if args.plugin else {}),
         "model": {"builder": builder, "params": model_params},
         "disturbance": {"kind": "impulse", "link": args.link, "at_frac": args.at_frac},
         "failure": {"foot_m": list(args.foot)}
@@ -197,6 +227,17 @@ def _common(p: argparse.ArgumentParser) -> None:
         "'distributed' extra",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _plugin_flag(p)
+
+
+def _plugin_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--plugin",
+        action="append",
+        metavar="MODULE_OR_FILE",
+        help="import a module or a .py file that registers controllers, here and in every "
+        "worker (repeat)",
+    )
 
 
 def add_cli(sub) -> None:
@@ -251,4 +292,129 @@ def add_cli(sub) -> None:
     mi.set_defaults(func=_max_impulse)
 
     ls = sub.add_parser("list", help="list studies and controllers")
+    ls.add_argument(
+        "--studies",
+        action="append",
+        metavar="DIR",
+        help="also list the studies (*.toml) in DIR (repeat)",
+    )
+    _plugin_flag(ls)
     ls.set_defaults(func=_list)
+
+    new = sub.add_parser(
+        "new-study",
+        help="write NAME.toml: a commented study template covering the schema",
+        description="Write a new study file from a commented template (every table of the "
+        "schema, with its defaults); edit it, then `balance-lab run NAME.toml`.",
+    )
+    new.add_argument("name", metavar="NAME", help="the study's name (and file stem)")
+    new.add_argument("--dir", default=".", metavar="DIR", help="where to write it (.)")
+    new.set_defaults(func=_new_study)
+
+
+def _new_study(args) -> int:
+    import re
+    from pathlib import Path
+
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", args.name):
+        raise ValueError(
+            f"NAME = {args.name!r} is not allowed: letters, digits, '-', '_' and '.', "
+            "starting with a letter or digit"
+        )
+    name = args.name.removesuffix(".toml")
+    path = Path(args.dir) / f"{name}.toml"
+    if path.exists():
+        raise ValueError(f"NAME = {args.name!r}: {str(path)!r} exists already; not overwritten")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(STUDY_TEMPLATE.replace("{name}", name))
+    print(f"wrote {path}: edit it, then `balance-lab run {path}`")
+    return 0
+
+
+# The template of `balance-lab new-study`: loads as it is (tests/test_plugins.py), a
+# small grid study of copr on the Fig. 4 model, every other key of the schema
+# commented out with its default.  {name} is the study's name.
+STUDY_TEMPLATE = """\
+# A balance-lab study (docs/study-schema.md has every key).  Run it with
+#   balance-lab run {name}.toml
+# Unknown keys and bad values are errors naming the key and this file.
+
+[study]
+name = "{name}"
+title = "{name}: copr against a few pushes"
+description = \"\"\"
+What this study asks, and which figure or claim it reproduces or extends.
+\"\"\"
+# plugins = ["my_controllers"]   # modules or .py files (relative to this file) that
+#                                # register controllers; imported in every worker
+
+# The model: "double_pendulum" (the Fig. 4 model by default) or "planar_biped".
+[model]
+builder = "double_pendulum"
+params = { m1 = 35.0, m2 = 35.0, L1 = 1.0, L2 = 1.0 }   # m1, m2, L1, L2, c1, c2, I1, I2
+
+# The lab's standard trial: 5 s of RK4 at 0.1 ms, recorded every 1 ms.
+[simulation]
+t_final_s = 5.0      # another value needs `note`: it changes what counts as a failure
+dt_s = 1e-4
+record_dt_s = 1e-3
+# note = ""
+
+# When a trial is lost (the defaults shown).
+[failure]
+foot_m = [-0.1, 0.1]            # the paper's CoP interval [m]
+# cop_tol_m = 1e-3
+# min_normal_N = 0.0
+# max_joint_rad = 1.5707963267948966
+# torso_above_horizontal = true
+# rest_angle_rad = 0.05
+# rest_rate_rads = 0.1
+# friction = 0.6                # Coulomb coefficient: slipping fails the trial (absent: none)
+
+# The push: an impulse at the middle of the top link at t = 0.
+[disturbance]
+kind = "impulse"                # or "push": force_N x duration_s, every pair a case
+link = -1
+at_frac = 0.5
+t_s = 0.0
+impulse_Ns = [5.0, 10.0, 15.0]  # or { start = 0.0, stop = 20.0, step = 5.0 }; not with [search]
+# force_N = [100.0]; duration_s = [0.1]     # kind = "push"
+# points = [[0, 1.0], [1, 0.5]]             # several (link, at_frac)
+# directions = [1, -1]                      # 1 from behind, -1 from the front
+
+# Instead of impulse_Ns: the largest survivable impulse, by bisection.
+# [search]
+# low_Ns = 0.0
+# high_Ns = 30.0
+# resolution_Ns = 0.1
+# probes = 7
+
+# The physical limit beside the controllers (a [search] study).
+# [bound]
+# enabled = false
+# params = {}
+
+# Imperfections: defaults in [sensing], [actuation], [plant], one case per entry.
+# [sensing]                     # keywords of lab.Sensing (noise_q_rad, delay_s, ...)
+# [actuation]                   # keywords of lab.Actuation (lag_s, torque_limit_Nm, ...)
+# [plant]                       # mass, length, com: fractions; seed
+# [[imperfection]]
+# name = "delay 10 ms"
+# sensing = { delay_s = 0.01 }
+# seeds = []
+
+# One entry per controller (`balance-lab list` shows each one's parameters).
+[[controller]]
+name = "copr"
+# variant = "default"           # a label; default: the params as k=v
+# params = { k_CoP = 100.0 }
+# paper = "copr"                # the paper's number for it (data/paper.toml)
+# sweep = { k_CoP = [50.0, 100.0] }   # one variant per combination
+
+[output]
+# trajectories = false
+# trajectory_dt_s = 0.01
+# latex = false
+plots = []                      # "bars", "response", "compare", "sweep", "push_map",
+                                # "ranking", "animation"
+"""

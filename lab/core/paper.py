@@ -12,8 +12,24 @@ import math
 import tomllib
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]  # the source tree: lab/core/paper.py -> ./
-DATA_DIR = ROOT / "data"
+# The source tree, or site-packages when installed: lab/core/paper.py -> ./
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def package_dir(package: str, source: str) -> Path:
+    """Where shipped files live: ``source`` (a folder of the source tree, such as
+    ``data``) when the lab runs from its source tree, else the installed package
+    ``package`` (the wheel ships ``data/`` as ``lab.data`` and ``studies/`` as ``studies``),
+    found with :mod:`importlib.resources`."""
+    here = ROOT / source
+    if (ROOT / "pyproject.toml").is_file() and here.is_dir():
+        return here
+    from importlib.resources import files
+
+    return Path(str(files(package)))
+
+
+DATA_DIR = package_dir("lab.data", "data")
 PAPER_FILE = DATA_DIR / "paper.toml"
 
 

@@ -94,13 +94,14 @@ def _plant(model_desc: dict, plant: dict | None):
     return _MODELS[key]
 
 
-def _controller(model_desc: dict, ctrl_desc: dict):
+def _controller(model_desc: dict, ctrl_desc: dict, plugins: list[str] = ()):
     """The controller of a case.  Continuous controllers are built once per process
     and description (their compiled rollout is cached on the object).  Sampled ones
     keep solver state between calls (warm starts), so each case gets a fresh one:
     a case's result then cannot depend on which cases ran before it on that worker."""
     import controllers
 
+    controllers.load_plugins(plugins)  # once per process; a fork inherits the driver's
     model = _model(model_desc)
     key = case_key({"model": model_desc, "controller": ctrl_desc})
     ctrl = _CONTROLLERS.get(key)
@@ -118,7 +119,7 @@ def _run_trial(desc: dict) -> tuple[dict, bytes | None]:
     from lab.sim.metrics import trajectory_metrics
     from lab.sim.simulate import simulate
 
-    model, ctrl = _controller(desc["model"], desc["controller"])
+    model, ctrl = _controller(desc["model"], desc["controller"], desc.get("plugins", ()))
     f = dict(desc["failure"])
     f["foot_m"] = tuple(f["foot_m"])
     criteria = FailureCriteria(**f)

@@ -33,6 +33,8 @@ def base_desc(
         "trajectory_dt_s": study.output.trajectory_dt_s if study.output.trajectories else None,
         "code": fingerprint,
     }
+    if study.plugins:  # the worker imports them before building the controller
+        desc["plugins"] = list(study.plugins)
     # Only non-empty imperfections enter the description: an ideal entry is then the
     # very same case as in an ideal study (same key, same stored result).
     if imp is not None:

@@ -8,7 +8,8 @@ checks that need the controller registry (names, parameter names and values) are
 
 The schema, every key with its default (the README has the same table)::
 
-    [study]       name (file stem), title (name), description ("")
+    [study]       name (file stem), title (name), description (""), plugins ([]:
+                  module names or .py paths relative to the study file)
     [model]       builder ("double_pendulum" | "planar_biped"), params ({}: the
                   builder's keywords, e.g. m1, m2, L1, L2, c1, c2, I1, I2)
     [simulation]  t_final_s (5.0; another value needs note), dt_s (1e-4),
@@ -39,9 +40,9 @@ from typing import Any
 
 from lab.core.failure import FailureCriteria
 from lab.core.models import MODEL_PARAMS, model_params
-from lab.core.paper import ROOT, paper_data
+from lab.core.paper import package_dir, paper_data
 
-STUDY_DIR = ROOT / "studies"
+STUDY_DIR = package_dir("studies", "studies")  # studies/*.toml, in the source tree or installed
 
 # The lab's standard trial length [s]: failure "not back at upright rest by t_final"
 # depends on it, so a study that changes it must say why (``[simulation] note``).
@@ -187,6 +188,7 @@ class Study:
     bound: BoundSpec = field(default_factory=BoundSpec)
     output: OutputSpec = field(default_factory=OutputSpec)
     imperfections: tuple[ImperfectionSpec, ...] = ()  # () = the ideal case only
+    plugins: tuple[str, ...] = ()  # imported before the study runs, in every worker
 
     @property
     def kind(self) -> str:
@@ -335,8 +337,6 @@ def _params(t: _Table, key: str) -> Params:
 # --- paper data --------------------------------------------------------------------
 
 
-
-
 # --- loading -----------------------------------------------------------------------
 
 
@@ -380,6 +380,7 @@ def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> 
     name = s.get("name", default_name, str)
     title = s.get("title", name, str)
     description = s.get("description", "", str)
+    plugins = _plugins(s, file)
     s.finish()
 
     m = _Table(top.get("model", {}), "[model] ", file)
@@ -532,7 +533,25 @@ def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> 
         bound=bound,
         output=output,
         imperfections=imperfections,
+        plugins=plugins,
     )
+
+
+def _plugins(s: _Table, file: str) -> tuple[str, ...]:
+    """``[study] plugins``: module names, or ``.py`` paths relative to the study file
+    (made absolute here, so that every worker finds them)."""
+    from lab.core.plugins import resolve_plugin
+
+    v = s.get("plugins", [], list)
+    if not all(isinstance(x, str) and x.strip() for x in v):
+        raise s.err(
+            "plugins", f"= {v!r} is not allowed: it must be a list of module names or .py paths"
+        )
+    base = Path(file).parent if Path(file).is_file() else Path.cwd()
+    try:
+        return tuple(resolve_plugin(x, base) for x in v)
+    except ValueError as err:
+        raise s.err("plugins", f"= {v!r} is not allowed: {err}") from None
 
 
 PLANT_KEYS = ("mass", "length", "com")
@@ -712,6 +731,7 @@ def check_runnable(study: Study) -> dict[tuple[str, str], str]:
     kind, ``"continuous"`` or ``"sampled"``."""
     import controllers
 
+    controllers.load_plugins(study.plugins)
     missing = sorted({c.name for c in study.controllers} - set(controllers.available()))
     if missing:
         raise ValueError(
