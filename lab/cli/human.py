@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from lab.analysis.human import compare_human
+from lab.analysis.human import EXAMPLE_CSV, compare_human
 
 
 def _cli(args) -> int:
@@ -23,13 +23,19 @@ def _cli(args) -> int:
 
 
 def add_cli(subparsers) -> None:
-    """``balance-lab compare-human FILE.csv [--out PLOT.png] [--baseline]``."""
+    """``balance-lab compare-human [FILE.csv] [--out PLOT.png] [--baseline]``."""
     p = subparsers.add_parser(
         "compare-human",
         help="fit the push behind a recording (t_s, ankle_rad, hip_rad[, cop_m])",
         description=compare_human.__doc__,
     )
-    p.add_argument("file", help="CSV recording; the format is in lab/human.py")
+    p.add_argument(
+        "file",
+        nargs="?",
+        default=str(EXAMPLE_CSV),
+        help="CSV recording; the format is in lab/analysis/human.py (default: the shipped "
+        "synthetic example, data/human_example.csv)",
+    )
     p.add_argument("--out", default=None, help="write a plot of recording, fit and error here")
     p.add_argument("--baseline", action="store_true", help="subtract the mean of rows with t_s < 0")
     p.set_defaults(func=_cli)

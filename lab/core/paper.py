@@ -16,20 +16,22 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def package_dir(package: str, source: str) -> Path:
+def package_dir(resource: str, source: str) -> Path:
     """Where shipped files live: ``source`` (a folder of the source tree, such as
-    ``data``) when the lab runs from its source tree, else the installed package
-    ``package`` (the wheel ships ``data/`` as ``lab.data`` and ``studies/`` as ``studies``),
-    found with :mod:`importlib.resources`."""
+    ``data``) when the lab runs from its source tree, else ``resource`` of the installed
+    packages, found with :mod:`importlib.resources`: ``"lab/data"`` (the wheel ships
+    ``data/`` inside ``lab``) or ``"studies"``."""
     here = ROOT / source
     if (ROOT / "pyproject.toml").is_file() and here.is_dir():
         return here
     from importlib.resources import files
 
-    return Path(str(files(package)))
+    package, _, sub = resource.partition("/")
+    found = files(package)  # a regular package: a folder on disk
+    return Path(str(found / sub if sub else found))
 
 
-DATA_DIR = package_dir("lab.data", "data")
+DATA_DIR = package_dir("lab/data", "data")
 PAPER_FILE = DATA_DIR / "paper.toml"
 
 
