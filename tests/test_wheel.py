@@ -27,6 +27,7 @@ import lab.engine.study as S
 
 ROOT = Path(__file__).resolve().parents[1]
 SKIP = (".git", ".venv", "results", "build", "site", "*.egg-info", "__pycache__", ".*cache")
+SKIP += ("dask-worker-space", "jit_tmp*", "tmp_casadi_compiler_shell*")
 
 PLUGIN_PYPROJECT = """\
 [build-system]

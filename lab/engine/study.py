@@ -6,7 +6,7 @@ Every key of a study file is known here; an unknown key or a bad value is a
 checks that need the controller registry (names, parameter names and values) are in
 :func:`check_runnable`, which the runner calls before it starts.
 
-The schema, every key with its default (the README has the same table)::
+The schema, every key with its default (docs/study-schema.md has the same table)::
 
     [study]       name (file stem), title (name), description (""), plugins ([]:
                   module names or .py paths relative to the study file)
