@@ -90,8 +90,13 @@ def _id(item) -> str:
 
 @pytest.fixture
 def clean_registry():
-    """Blocks register controllers (the README's example, a plug-in): undo it after."""
+    """The lab's own controllers only, as a reader has them (another test may have
+    loaded a plug-in of the same name), and what the blocks register undone after."""
     before = (dict(registry._REGISTRY), dict(registry._DEFAULT_MODEL))
+    for name, factory in before[0].items():
+        if not getattr(factory, "__module__", "").startswith("controllers."):
+            registry._REGISTRY.pop(name)
+            registry._DEFAULT_MODEL.pop(name)
     yield
     registry._REGISTRY.clear()
     registry._REGISTRY.update(before[0])

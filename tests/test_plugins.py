@@ -29,6 +29,26 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "docs" / "examples"
 NAMING = ["controller", "variant", "paper_max_impulse_Ns", "paper_note", "case_key"]
 
 
+@pytest.fixture(autouse=True)
+def restore_registry():
+    """Each test's plug-ins are forgotten after it (registry, imported files), so that
+    the registry-wide tests elsewhere see the lab's own controllers only."""
+    from controllers import registry
+    from lab.core import plugins
+
+    before = (dict(registry._REGISTRY), dict(registry._DEFAULT_MODEL))
+    files = dict(plugins._LOADED_FILES)
+    yield
+    for path, module in list(plugins._LOADED_FILES.items()):
+        if path not in files:
+            del plugins._LOADED_FILES[path]
+            sys.modules.pop(module, None)
+    sys.modules.pop("named_plugin_mod", None)
+    for reg, old in zip((registry._REGISTRY, registry._DEFAULT_MODEL), before):
+        reg.clear()
+        reg.update(old)
+
+
 @pytest.fixture
 def study_dir(tmp_path):
     """The docs' plug-in study and its plug-in file, copied to a fresh folder."""
