@@ -37,6 +37,7 @@ plugins:
 nav:
   - Home: index.md
   - Getting started: getting-started.md
+  - Installing and extending: install.md
   - The paper-to-code map: paper-map.md
   - Conventions: conventions.md
   - Controllers:
