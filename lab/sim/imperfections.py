@@ -208,3 +208,45 @@ def perturbed(
             inertia = link.inertia_kgm2 * (1 + fm[i]) * (1 + fl[i]) ** 2
         links.append(replace(link, mass_kg=m, length_m=L, com_frac=c, inertia_kgm2=inertia))
     return replace(params, links=tuple(links), name=f"{params.name}~perturbed")
+
+
+LATENCY_MODELS = ("ideal", "one_period")
+
+
+def check_latency(latency) -> str | float:
+    """The timing model of a trial: ``"ideal"``, ``"one_period"``, or a fixed latency in
+    seconds (a finite number >= 0; ``0`` is ``"ideal"``).  Returns it normalised."""
+    if isinstance(latency, str):
+        if latency not in LATENCY_MODELS:
+            raise ValueError(
+                f"latency = {latency!r} is not allowed: choose one of {LATENCY_MODELS} "
+                "or give a number of seconds >= 0"
+            )
+        return latency
+    if isinstance(latency, bool) or not isinstance(latency, (int, float, np.integer, np.floating)):
+        raise ValueError(
+            f"latency = {latency!r} is not allowed: choose one of {LATENCY_MODELS} "
+            "or give a number of seconds >= 0"
+        )
+    value = _nonneg("latency", latency)
+    return "ideal" if value == 0 else value
+
+
+def latency_seconds(latency, period_s: float) -> float:
+    """[s] the time from a control sample to the instant its command starts acting:
+    0 for ``"ideal"``, one control period for ``"one_period"``, else the number given."""
+    latency = check_latency(latency)
+    if latency == "ideal":
+        return 0.0
+    if latency == "one_period":
+        return float(period_s)
+    return float(latency)
+
+
+def latency_budget_s(latency, period_s: float) -> float:
+    """[s] the longest solve that keeps real time under ``latency``: the command must be
+    ready when it is due to act, and the next sample needs the processor one period
+    later, so ``min(latency, period)``; for ``"ideal"`` (a command needing no time,
+    which no computer keeps) the loose condition of keeping pace, one period."""
+    lat = latency_seconds(latency, period_s)
+    return float(period_s) if lat == 0 else min(lat, float(period_s))

@@ -14,7 +14,7 @@ Failure detection runs vectorised over the finished trajectory (:mod:`lab.core.f
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -24,7 +24,14 @@ from lab.core.disturbances import Impulse, Push
 from lab.core.failure import FailureCriteria
 from lab.core.params import check_positive
 from lab.sim import rollout
-from lab.sim.imperfections import Actuation, Measurement, Sensing
+from lab.sim.imperfections import (
+    Actuation,
+    Measurement,
+    Sensing,
+    check_latency,
+    latency_budget_s,
+    latency_seconds,
+)
 
 
 @dataclass
@@ -117,6 +124,7 @@ def simulate(
     sensing: Sensing | None = None,
     actuation: Actuation | None = None,
     stop_on_failure: bool = False,
+    latency: str | float = "ideal",
 ) -> Trajectory:
     """Simulate ``controller`` on ``model`` from ``x0`` (default upright rest) under
     ``disturbance`` (an :class:`Impulse`, a :class:`Push`, a list of them, or None).
@@ -130,6 +138,20 @@ def simulate(
     rate limits, actuator lag, a control period for continuous controllers) make the
     trial imperfect (:mod:`lab.sim.imperfections`); left at None, or ideal, the trial runs
     exactly as without them.
+
+    ``latency`` is the timing model (:func:`lab.sim.imperfections.check_latency`):
+    ``"ideal"`` (the paper's setting, the default) applies each command at its own
+    sample; ``"one_period"`` applies the command computed from the measurement at sample
+    ``k`` from sample ``k + 1`` to ``k + 2``; a number is a fixed latency in seconds (a
+    whole number of steps).  Until the first command arrives the actuators hold the
+    static holding torque of the start state, ``N(q0, 0)`` of Eq. (1) (zero at upright
+    rest).  A continuous controller with a latency is sampled at the actuation period
+    (``Actuation.control_period_s``, default 1 ms) and its output delayed the same way:
+    its measurement goes through a delay line of the latency (a continuous law has no
+    solve to wait for, so the command of sample ``k`` is the law applied to the
+    measurement of sample ``k``, acting one latency later).  The measured solve time of
+    every sample stays in ``info``; ``meta`` records the latency and the budget it allows
+    (:func:`lab.sim.imperfections.latency_budget_s`).
 
     ``stop_on_failure`` ends a sampled controller's trial at the control period in
     which it fails (the rest of the record is NaN: not simulated); a QP controller
@@ -166,6 +188,35 @@ def simulate(
         )
     sensing = sensing or Sensing()
     actuation = actuation or Actuation()
+    latency = check_latency(latency)
+    given_sensing = sensing
+    if kind == "sampled":
+        period = controller.period_s
+    elif latency != "ideal" or not (sensing.ideal and actuation.ideal):
+        period = actuation.control_period_s or 1e-3
+    else:
+        period = None  # an ideal continuous trial has no control period
+    lat_s = latency_seconds(latency, period or 0.0)
+    lag = (0, 0, None)
+    if lat_s:
+        lat_steps = int(round(lat_s / dt))
+        if not math.isclose(lat_steps * dt, lat_s, rel_tol=1e-9):
+            raise ValueError(
+                f"latency = {latency!r} is not allowed with dt = {dt!r}: it must be a whole "
+                "number of simulation steps"
+            )
+        if kind == "continuous":
+            n_per = lat_s / period
+            if abs(n_per - round(n_per)) > 1e-9:
+                raise ValueError(
+                    f"latency = {latency!r} is not allowed for a continuous controller sampled "
+                    f"at {period!r} s: it must be a whole number of control periods"
+                )
+            sensing = replace(sensing, delay_s=sensing.delay_s + lat_s)
+        else:
+            n_sub = int(round(period / dt))
+            hold = model.bias(x0[: model.nq], np.zeros(model.nq))
+            lag = (lat_steps // max(n_sub, 1), lat_steps % max(n_sub, 1), hold)
     if not (sensing.ideal and actuation.ideal):
         X, tau, mon, info, k = _run_imperfect(
             model,
@@ -179,6 +230,7 @@ def simulate(
             record_dt,
             sensing,
             actuation,
+            lag,
             criteria if stop_on_failure else None,
         )
         cop, f_n, f_t, com = info.pop("_cop"), info.pop("_fn"), info.pop("_ft"), info.pop("_com")
@@ -210,10 +262,10 @@ def simulate(
                 f"period_s = {controller.period_s!r} is not allowed with dt = {dt!r}: the "
                 "control period must be a whole number of simulation steps"
             )
-        k_fine = _record_stride(n_steps, dt, record_dt, n_sub)
+        k_fine = _record_stride(n_steps, dt, record_dt, _piece_steps(n_sub, lag))
         stop = criteria if stop_on_failure else None
         X, tau, mon, info = _run_sampled(
-            model, controller, x0, fx, p, W, at, n_sub, k_fine, dt, stop
+            model, controller, x0, fx, p, W, at, n_sub, k_fine, dt, lag, stop
         )
         k = _record_stride(n_steps, dt, record_dt)
         if k % k_fine:
@@ -249,10 +301,20 @@ def simulate(
             "dt": dt,
             "t_final": t_final,
             "record_dt": k * dt,
-            "sensing": asdict(sensing),
+            "sensing": asdict(given_sensing),
             "actuation": asdict(actuation),
+            "latency": latency,
+            "latency_s": lat_s,
+            "control_period_s": period,
+            "budget_s": latency_budget_s(latency, period) if period else None,
         },
     )
+
+
+def _piece_steps(n_sub: int, lag) -> int:
+    """Steps between the instants the held command may change: the period, or with a
+    latency that is not a whole number of periods, the gcd of the period and the rest."""
+    return math.gcd(n_sub, lag[1]) if lag[1] else n_sub
 
 
 def _decimate(X, tau, mon, info, r: int):
@@ -281,61 +343,125 @@ def _failed(criteria, X, mon, nq, r0, r1, k, dt) -> bool:
     return criteria.evaluate(t, q, v, seg, check_rest=False)[0] is not None
 
 
-def _not_simulated(X, tau, mon, r1) -> None:
-    """After a stop: the rest of the record is NaN."""
-    X[:, r1 + 1 :] = np.nan
-    tau[r1:] = np.nan
-    mon[:, r1:] = np.nan
-
-
-def _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k, dt, stop=None):
-    """Zero-order hold: call ``control`` every period, roll the plant in between.
-    ``stop``: the failure criteria that end the trial early, or None."""
+def _run_sampled(model, controller, x0, fx, p, W, at, n_sub, k, dt, lag, stop=None):
+    """Zero-order hold: call ``control`` every period, roll the plant in between
+    (:func:`_sample_loop`).  ``stop``: the failure criteria that end the trial early,
+    or None."""
     n_ch = W.shape[1]
     n_steps = fx.shape[1]
     chunk = rollout.plant_chunk(model, dt, n_ch, k)
-    period = rollout.mapped_accum(chunk, n_sub // k, model, ("pchunk", dt, n_ch, k))
     _, jump, _ = rollout.plant(model, dt, n_ch)
     controller.reset(x0)
+
+    def roll(x, y, u, a, b, p_):
+        fn = rollout.mapped_accum(chunk, (b - a) // k, model, ("pchunk", dt, n_ch, k))
+        return fn(x, u, fx[:, a:b], p_[:, a:b], W, at)
+
+    X, _, U, mon, infos, stopped = _sample_loop(
+        x0,
+        n_steps,
+        n_sub,
+        k,
+        model.nx,
+        model.nu,
+        p,
+        lambda x, pk: jump(x, pk, W, at),
+        roll,
+        lambda x: x,
+        _commander(controller, dt),
+        lag,
+        _stopper(stop, model.nq, k, dt),
+    )
+    tau = U.T.copy()
+    if stopped is not None:  # after a stop: the rest of the record is not simulated
+        tau[stopped:] = np.nan
     n_rec = n_steps // k
-    X = np.empty((model.nx, n_rec + 1))
-    tau = np.empty((n_rec + 1, model.nu))
-    mon = np.empty((len(rollout.MONITOR_NAMES), n_rec))
-    X[:, 0] = x0
-    infos: list[dict] = []
-    x = x0
-    p = p.copy()
-    for k0 in range(0, n_steps, n_sub):
-        if p[:, k0].any():  # an impulse landing on a sample instant is seen at once
-            x = np.array(jump(x, p[:, k0], W, at)).ravel()
-            X[:, k0 // k] = x
-            p[:, k0] = 0.0
-        cmd = controller.control(k0 * dt, x)
-        u = np.asarray(cmd.u, dtype=float).ravel()
-        infos.append(dict(cmd.info))
-        k1 = min(k0 + n_sub, n_steps)
-        r0, r1 = k0 // k, k1 // k
-        if k1 - k0 == n_sub:
-            seg, m = period(x, u, fx[:, k0:k1], p[:, k0:k1], W, at)
-        else:  # a last, shorter period
-            short = rollout.mapped_accum(chunk, r1 - r0, model, ("pchunk", dt, n_ch, k))
-            seg, m = short(x, u, fx[:, k0:k1], p[:, k0:k1], W, at)
-        seg = np.array(seg)
-        X[:, r0 + 1 : r1 + 1] = seg
-        mon[:, r0:r1] = np.array(m)
-        tau[r0:r1] = u
-        x = seg[:, -1]
-        if _failed(stop, X, mon, model.nq, r0, r1, k, dt):
-            _not_simulated(X, tau, mon, r1)
-            break
-    else:
-        tau[-1] = tau[-2]
     keys = sorted({key for d in infos for key in d})
     per_sample = {key: np.array([d.get(key, np.nan) for d in infos], dtype=float) for key in keys}
     # Hold each sample's info over its period, so info arrays align with t.
     idx = np.minimum(np.arange(n_rec + 1) * k // n_sub, len(infos) - 1)
     info = {key: val[idx] for key, val in per_sample.items()}
     return X, tau, mon, info
+
+
+def _commander(controller, dt):
+    """``command(k0, y) -> (u, info)`` of a sampled controller at step ``k0``."""
+
+    def command(k0, y):
+        cmd = controller.control(k0 * dt, y)
+        return np.asarray(cmd.u, dtype=float).ravel(), dict(cmd.info)
+
+    return command
+
+
+def _stopper(criteria, nq, k, dt):
+    """``stop(X, mon, r0, r1)`` for ``stop_on_failure``, or None."""
+    if criteria is None:
+        return None
+    return lambda X, mon, r0, r1: _failed(criteria, X, mon, nq, r0, r1, k, dt)
+
+
+def _sample_loop(xs, n_steps, n_sub, k, nx, nu, p, jump, roll, observe, command, lag, stop):
+    """The one loop over control samples, for every path that calls a controller from
+    Python (ideal sampled, imperfect sampled, imperfect continuous without the compiled
+    rollout).
+
+    At each sample ``k0`` an impulse landing there is applied at once, ``observe(x)``
+    gives what the controller sees, ``command(t, y)`` returns ``(u, info)`` (``info``
+    None: a continuous controller, nothing to record), and ``roll(xs, y, u, k0, k1)``
+    rolls the plant over steps ``k0..k1`` with ``u`` held, returning the records and
+    the monitor.  ``lag = (delay, offset, hold)`` is the latency in whole periods plus
+    a remainder in steps: the command of sample ``j`` acts from step
+    ``k0_j + delay * n_sub + offset`` for one period; before the first command the
+    actuators hold ``hold``.  ``stop(X, mon, r0, r1)`` says the trial has failed.
+
+    Returns ``(X, Y, U, mon, infos, stopped)``; ``stopped`` is the last simulated
+    record after an early stop, else None (the rest of ``X`` and ``mon`` is NaN)."""
+    delay, offset, hold = lag
+    n_rec = n_steps // k
+    X = np.empty((len(xs), n_rec + 1))
+    Y = np.empty((nx, n_rec + 1))
+    U = np.zeros((nu, n_rec + 1))
+    mon = np.empty((len(rollout.MONITOR_NAMES), n_rec))
+    X[:, 0] = xs
+    infos: list[dict] = []
+    queue = [hold] * (delay + (1 if offset else 0))  # computed, not yet acting
+    p = p.copy()
+    stopped = None
+    for k0 in range(0, n_steps, n_sub):
+        if p[:, k0].any():  # an impulse landing on a sample instant is seen at once
+            xs = xs.copy()
+            xs[:nx] = np.array(jump(xs[:nx], p[:, k0])).ravel()
+            X[:, k0 // k] = xs
+            p[:, k0] = 0.0
+        y = observe(xs[:nx])
+        u, info = command(k0, y)
+        if info is not None:
+            infos.append(info)
+        queue.append(u)
+        k1 = min(k0 + n_sub, n_steps)
+        # with an offset the period has two pieces: the older command, then the newer
+        pieces = [(k0, min(k0 + offset, k1), queue.pop(0))] if offset else []
+        pieces.append((pieces[0][1] if offset else k0, k1, queue[0] if offset else queue.pop(0)))
+        for a, b, u_now in pieces:
+            if b == a:
+                continue
+            ra, rb = a // k, b // k
+            seg, m = roll(xs, y, u_now, a, b, p)
+            seg = np.array(seg)
+            X[:, ra + 1 : rb + 1] = seg
+            Y[:, ra : rb + 1] = y[:, None]
+            U[:, ra : rb + 1] = u_now[:, None]
+            mon[:, ra:rb] = np.array(m)
+            xs = seg[:, -1]
+        r0, r1 = k0 // k, k1 // k
+        if stop is not None and stop(X, mon, r0, r1):
+            X[:, r1 + 1 :] = np.nan
+            Y[:, r1 + 1 :] = np.nan
+            mon[:, r1:] = np.nan
+            stopped = r1
+            break
+    return X, Y, U, mon, infos, stopped
 
 
 # Continuous controllers under imperfect sensing run as one compiled rollout over the
@@ -383,7 +509,7 @@ class _Imperfect:
 
 
 def _run_imperfect(
-    model, controller, x0, fx, p, W, at, dt, record_dt, sensing, actuation, stop=None
+    model, controller, x0, fx, p, W, at, dt, record_dt, sensing, actuation, lag, stop=None
 ):
     """Sampled measurement, imperfect sensing and actuation (:mod:`lab.sim.imperfections`).
 
@@ -416,7 +542,7 @@ def _run_imperfect(
         at=at,
         dt=dt,
         n_sub=n_sub,
-        k=_record_stride(n_steps, dt, record_dt, n_sub),
+        k=_record_stride(n_steps, dt, record_dt, _piece_steps(n_sub, lag)),
         act=np.concatenate([*limits, [1.0 / actuation.lag_s if lagged else 0.0]]),
         lagged=lagged,
         meas=Measurement(sensing, model.nq, period, x_before=x0),
@@ -426,54 +552,47 @@ def _run_imperfect(
     if continuous and COMPILED_MEASUREMENT and n_steps % n_sub == 0:
         X, Y, U, mon, infos = _imperfect_compiled(s)
     else:
-        X, Y, U, mon, infos = _imperfect_loop(s, stop)
+        X, Y, U, mon, infos = _imperfect_loop(s, stop, lag)
     return _imperfect_outputs(s, X, Y, U, mon, infos, record_dt)
 
 
-def _imperfect_loop(s: _Imperfect, stop):
-    """The Python loop over control samples (any controller)."""
+def _imperfect_loop(s: _Imperfect, stop, lag):
+    """The Python loop over control samples (any controller), :func:`_sample_loop`
+    on the measured rollout."""
     m = s.model
-    step, _, _ = rollout.measured(
-        m, s.controller if s.continuous else None, s.dt, s.W.shape[1], s.lagged
-    )
+    n_ch = s.W.shape[1]
+    step, _, _ = rollout.measured(m, s.controller if s.continuous else None, s.dt, n_ch, s.lagged)
     xs = s.start()
-    chunk = rollout.measured_chunk(step, len(xs), s.W.shape[1], s.k, s.owner, s.key)
-    _, jump, _ = rollout.plant(m, s.dt, s.W.shape[1])
-    if not s.continuous:
+    chunk = rollout.measured_chunk(step, len(xs), n_ch, s.k, s.owner, s.key)
+    _, jump, _ = rollout.plant(m, s.dt, n_ch)
+    if s.continuous:  # its command is inside the rollout; nothing to call
+
+        def command(k0, y):
+            return np.zeros(m.nu), None
+
+    else:
         s.controller.reset(s.x0)
-    n_rec = s.n_steps // s.k
-    X = np.empty((len(xs), n_rec + 1))
-    Y = np.empty((m.nx, n_rec + 1))
-    U = np.zeros((m.nu, n_rec + 1))
-    mon = np.empty((len(rollout.MONITOR_NAMES), n_rec))
-    X[:, 0] = xs
-    infos: list[dict] = []
-    p = s.p.copy()
-    for k0 in range(0, s.n_steps, s.n_sub):
-        if p[:, k0].any():
-            xs[: m.nx] = np.array(jump(xs[: m.nx], p[:, k0], s.W, s.at)).ravel()
-            X[:, k0 // s.k] = xs
-            p[:, k0] = 0.0
-        y = s.meas.observe(xs[: m.nx])
-        u = np.zeros(m.nu)
-        if not s.continuous:
-            cmd = s.controller.control(k0 * s.dt, y)
-            u = np.asarray(cmd.u, dtype=float).ravel()
-            infos.append(dict(cmd.info))
-        k1 = min(k0 + s.n_sub, s.n_steps)
-        r0, r1 = k0 // s.k, k1 // s.k
-        roll = rollout.mapped_accum(chunk, r1 - r0, s.owner, ("mchunk", s.key, s.k))
-        seg, mk = roll(xs, y, u, s.act, s.fx[:, k0:k1], p[:, k0:k1], s.W, s.at)
-        seg = np.array(seg)
-        X[:, r0 + 1 : r1 + 1] = seg
-        Y[:, r0 : r1 + 1] = y[:, None]
-        U[:, r0 : r1 + 1] = u[:, None]
-        mon[:, r0:r1] = np.array(mk)
-        xs = seg[:, -1]
-        if not s.continuous and _failed(stop, X, mon, m.nq, r0, r1, s.k, s.dt):
-            X[:, r1 + 1 :] = np.nan
-            mon[:, r1:] = np.nan
-            break
+        command = _commander(s.controller, s.dt)
+
+    def roll(x, y, u, a, b, p_):
+        fn = rollout.mapped_accum(chunk, (b - a) // s.k, s.owner, ("mchunk", s.key, s.k))
+        return fn(x, y, u, s.act, s.fx[:, a:b], p_[:, a:b], s.W, s.at)
+
+    X, Y, U, mon, infos, _ = _sample_loop(
+        xs,
+        s.n_steps,
+        s.n_sub,
+        s.k,
+        m.nx,
+        m.nu,
+        s.p,
+        lambda x, pk: jump(x, pk, s.W, s.at),
+        roll,
+        s.meas.observe,
+        command,
+        lag,
+        None if s.continuous else _stopper(stop, m.nq, s.k, s.dt),
+    )
     return X, Y, U, mon, infos
 
 
