@@ -152,6 +152,8 @@ def _max_impulse(args) -> int:
             {"name": args.controller, "params": parse_assignments(args.param, "--param")}
         ],
     }
+    if args.latency is not None:
+        data["timing"] = {"latency": _latency_arg(args.latency)}
     st = S.from_dict(data, file="(command line)")
     S.check_runnable(st)
     tables, stats = runner.run_studies(
@@ -163,11 +165,10 @@ def _max_impulse(args) -> int:
     )
     row = tables[st.name].iloc[0]
     if not args.quiet:
-        _print_table(
-            tables[st.name][
-                ["controller", "max_impulse_Ns", "first_failure_Ns", "first_failure", "monotone"]
-            ]
-        )
+        cols = ["controller", "max_impulse_Ns", "first_failure_Ns", "first_failure", "monotone"]
+        if args.latency is not None:
+            cols += ["latency", "period_us", "solve_us_p99", "overruns", "realtime"]
+        _print_table(tables[st.name][cols])
         print(f"{stats.computed} cases computed, {stats.from_store} from the store")
     if row["outcome"] != "bracketed":
         print(f"note: {row['outcome']}", file=sys.stderr)
@@ -178,6 +179,14 @@ def _max_impulse(args) -> int:
     value = float(row["max_impulse_Ns"])
     print("nan" if math.isnan(value) else f"{value:g}")
     return 0 if row["outcome"] == "bracketed" else 1
+
+
+def _latency_arg(text: str) -> str | float:
+    """``--latency``: ``ideal``, ``one_period`` or seconds (checked by the study loader)."""
+    try:
+        return float(text)
+    except ValueError:
+        return text
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -246,6 +255,14 @@ def add_cli(sub) -> None:
         default=None,
         metavar="MU",
         help="Coulomb coefficient of the ground: slipping fails the trial (none)",
+    )
+    mi.add_argument(
+        "--latency",
+        default=None,
+        metavar="MODEL",
+        help="timing model: ideal (the paper's, default), one_period (each command acts one "
+        "control period after its sample; continuous controllers sampled at 1 kHz), or a "
+        "latency in seconds; adds the real-time columns",
     )
     _common(mi)
     mi.set_defaults(func=_max_impulse)

@@ -37,10 +37,6 @@ FINGERPRINT_SOURCES = (
 )
 FINGERPRINT_PACKAGES = ("casadi", "numpy", "scipy", "control", "cvxpy", "osqp", "clarabel")
 
-# Measured wall times reported by sampled controllers: they differ from run to run,
-# so they are the only columns outside the bit-for-bit reproducibility guarantee.
-TIMING_COLUMNS = ("solve_us_p50", "solve_us_p95", "solve_us_max")
-
 
 def package_versions(names: Iterable[str]) -> dict[str, str | None]:
     from importlib import metadata
@@ -134,6 +130,7 @@ def _run_trial(desc: dict) -> tuple[dict, bytes | None]:
         sensing=Sensing(**desc.get("sensing", {})),
         actuation=Actuation(**desc.get("actuation", {})),
         stop_on_failure=True,  # the metrics stop at the failure anyway
+        latency=desc.get("timing", {}).get("latency", "ideal"),
     )
     period = getattr(ctrl, "period_s", None) if ctrl.kind == "sampled" else None
     metrics = trajectory_metrics(traj, criteria, period)

@@ -39,6 +39,9 @@ def base_desc(
         for part in ("sensing", "actuation", "plant"):
             if getattr(imp, part):
                 desc[part] = S.params_dict(getattr(imp, part))
+    # Likewise only a latency that is not the ideal one: an ideal trial is the same case.
+    if study.timing is not None and study.timing.latency != "ideal":
+        desc["timing"] = {"latency": study.timing.latency}
     return desc
 
 

@@ -133,6 +133,16 @@ class ImperfectionSpec:
 
 
 @dataclass(frozen=True)
+class TimingSpec:
+    """``[timing]``: the timing model of every trial (``latency`` of :func:`lab.simulate`:
+    ``"ideal"``, ``"one_period"`` or seconds).  A study with a ``[timing]`` table also
+    gets the real-time columns (``period_us``, ``solve_us_p99``, ``overruns``,
+    ``realtime``)."""
+
+    latency: str | float = "ideal"
+
+
+@dataclass(frozen=True)
 class SimulationSpec:
     """``[simulation]``: the arguments of :func:`lab.simulate`."""
 
@@ -187,6 +197,7 @@ class Study:
     bound: BoundSpec = field(default_factory=BoundSpec)
     output: OutputSpec = field(default_factory=OutputSpec)
     imperfections: tuple[ImperfectionSpec, ...] = ()  # () = the ideal case only
+    timing: TimingSpec | None = None  # None: no [timing] table, the ideal timing
 
     @property
     def kind(self) -> str:
@@ -225,6 +236,8 @@ class Study:
             for i in self.imperfections
         ]
         d["kind"] = self.kind
+        if self.timing is None:  # the resolved config of a study without [timing] is unchanged
+            d.pop("timing")
         return plain(d)
 
 
@@ -513,6 +526,7 @@ def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> 
             )
         seen.add((c.name, c.variant))
     imperfections = _imperfections(top, model, file)
+    timing = _timing(top, file)
     if search is not None and (dist.points or dist.directions != (1.0,)):
         raise ValueError(
             f"{file}: [disturbance] points and directions need a grid study (no [search])"
@@ -532,7 +546,24 @@ def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> 
         bound=bound,
         output=output,
         imperfections=imperfections,
+        timing=timing,
     )
+
+
+def _timing(top: _Table, file: str) -> TimingSpec | None:
+    """``[timing] latency = "ideal" | "one_period" | seconds``."""
+    from lab.sim.imperfections import check_latency
+
+    if "timing" not in top.data:
+        return None
+    t = _Table(top.get("timing", {}, dict), "[timing] ", file)
+    value = t.get("latency", "ideal")
+    try:
+        latency = check_latency(value)
+    except ValueError as err:
+        raise ValueError(f"{file}: [timing] {err}") from None
+    t.finish()
+    return TimingSpec(latency=latency)
 
 
 PLANT_KEYS = ("mass", "length", "com")

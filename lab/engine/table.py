@@ -12,9 +12,20 @@ from lab.engine import study as S
 from lab.engine.plan import StudyRun, model_label
 from lab.engine.search import Search
 
-# Measured wall times reported by sampled controllers: they differ from run to run,
+# Measured wall times reported by sampled controllers, and what follows from them
+# (overruns of the latency's budget, real time kept): they differ from run to run,
 # so they are the only columns outside the bit-for-bit reproducibility guarantee.
-TIMING_COLUMNS = ("solve_us_p50", "solve_us_p95", "solve_us_max")
+TIMING_COLUMNS = (
+    "solve_us_p50",
+    "solve_us_p95",
+    "solve_us_p99",
+    "solve_us_max",
+    "overruns",
+    "realtime",
+)
+# The real-time columns (lab.sim.metrics.realtime_stats), in the tables of studies
+# that declare [timing] only: the tables of the others keep their columns.
+REALTIME_COLUMNS = ("period_us", "solve_us_p99", "overruns", "realtime")
 
 
 def static_columns(
@@ -42,12 +53,15 @@ def static_columns(
     return cols
 
 
-def _metric_columns(rec: dict | None) -> dict:
+def _metric_columns(rec: dict | None, timing: bool = True) -> dict:
     if rec is None:
         return {}
     if rec["status"] != "ok":
         return {"survived": False, "error": (rec.get("error") or "").splitlines()[0]}
-    return {**rec["result"], "error": ""}
+    res = rec["result"]
+    if not timing:
+        res = {k: v for k, v in res.items() if k not in REALTIME_COLUMNS}
+    return {**res, "error": ""}
 
 
 def study_table(r: StudyRun) -> pd.DataFrame:
@@ -85,7 +99,9 @@ def study_table(r: StudyRun) -> pd.DataFrame:
             out["diff_from_paper_Ns"] = out["max_impulse_Ns"] - value
             out["bound_Ns"] = bound_Ns
             out["fraction_of_bound"] = out["max_impulse_Ns"] / bound_Ns
-            m = _metric_columns(at_max)
+            m = _metric_columns(at_max, st.timing is not None)
+            if st.timing is not None:
+                out["latency"] = _latency_label(st.timing.latency)
             for drop in ("survived", "failure", "failure_time_s", "failure_detail", "error"):
                 m.pop(drop, None)
             out.update(m)
@@ -99,7 +115,9 @@ def study_table(r: StudyRun) -> pd.DataFrame:
                     else out["force_N"] * out["duration_s"],
                 }
             )
-            out.update(_metric_columns(rec))
+            out.update(_metric_columns(rec, st.timing is not None))
+            if st.timing is not None:
+                out["latency"] = _latency_label(st.timing.latency)
             out["paper_max_impulse_Ns"] = value
             out["paper_note"] = note
             out["bound_Ns"] = bound_Ns
@@ -115,12 +133,18 @@ def study_table(r: StudyRun) -> pd.DataFrame:
     return df
 
 
+def _latency_label(latency) -> str:
+    """The declared latency as a table cell: its name, or seconds."""
+    return latency if isinstance(latency, str) else f"{latency:g} s"
+
+
 _FIRST = [
     "study",
     "controller",
     "variant",
     "imperfection",
     "seed",
+    "latency",
     "model",
     "disturbance",
     "push_link",

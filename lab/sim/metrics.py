@@ -114,6 +114,61 @@ def trajectory_metrics(
     sq = (np.asarray(tau, dtype=float) ** 2).sum(axis=1)
     out["effort_N2m2s"] = _f(np.sum(0.5 * (sq[1:] + sq[:-1]) * np.diff(t))) if len(t) > 1 else 0.0
     out.update(solver_stats(info, t, period_s, whole=len(t) == len(traj.t)))
+    out.update(realtime_stats(info, t, traj.meta or {}, period_s, whole=len(t) == len(traj.t)))
+    return out
+
+
+def _per_sample(info: dict, t, period_s, whole: bool, key: str) -> np.ndarray:
+    """One value of ``info[key]`` per control sample (the simulator holds each sample's
+    info over its period; the last record, at t_final, repeats the last sample)."""
+    a = np.asarray(info[key], dtype=float)
+    if period_s and len(t) > 1:
+        stride = max(1, int(round(period_s / (t[1] - t[0]))))
+        return a[slice(0, len(a) - 1 if whole and len(a) > 1 else len(a), stride)]
+    return a
+
+
+def realtime_stats(info: dict, t, meta: dict, period_s: float | None, whole: bool = True) -> dict:
+    """Did the controller keep real time on the machine that ran the trial?
+
+    * ``period_us`` [us]: the control period (declared: a sampled controller's own, or
+      the actuation period at which a continuous one is sampled; NaN for an ideal
+      continuous trial, which has none);
+    * ``solve_us_p99`` [us]: the 99th percentile of the measured per-sample solve time;
+    * ``overruns``: samples whose measured solve took longer than the budget the
+      declared latency allows (``meta["budget_s"]``, see
+      :func:`lab.sim.imperfections.latency_budget_s`);
+    * ``realtime``: no overrun.
+
+    The solve time is ``info["solve_us"]``, or for a controller that reports only its
+    plans' times, ``info["solve_s"]`` over the samples that planned (``nmpc``: the
+    NLP; its tracking law's microseconds between plans are not measured).  A controller
+    that reports neither (a continuous law, compiled into the rollout) has NaN
+    ``solve_us_p99`` and ``overruns`` and an empty
+    ``realtime``: not measured, so not claimed.  Measured columns: they differ from run
+    to run (:data:`lab.engine.table.TIMING_COLUMNS`)."""
+    control_period = meta.get("control_period_s")
+    out = {
+        "solve_us_p99": math.nan,
+        "period_us": math.nan if not control_period else float(control_period) * 1e6,
+        "overruns": math.nan,
+        "realtime": "",
+    }
+    if "solve_us" in info:
+        us = _per_sample(info, t, period_s, whole, "solve_us")
+    elif "solve_s" in info:  # the samples that planned
+        us = _per_sample(info, t, period_s, whole, "solve_s") * 1e6
+        us = us[us > 0]
+    else:
+        return out
+    us = us[np.isfinite(us)]
+    if us.size:
+        out["solve_us_p99"] = float(np.percentile(us, 99))
+    budget = meta.get("budget_s")
+    if budget:
+        n_over = int(np.sum(us > float(budget) * 1e6))
+        out["overruns"] = float(n_over)
+        out["realtime"] = "yes" if n_over == 0 else "no"
     return out
 
 
