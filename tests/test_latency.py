@@ -8,7 +8,6 @@ delay), a sampled law whose every call the test records, the statics of the mode
 from __future__ import annotations
 
 import math
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -275,37 +274,22 @@ def test_realtime_fig6_loads_and_runs_without_nmpc_rt(tmp_path):
     assert kinds[("clqr", "lookahead 1.0 s")] == "sampled"
 
 
-def test_max_impulse_latency_flag(tmp_path):
+def test_max_impulse_latency_flag(tmp_path, capsys):
     """``balance-lab max-impulse lqr --latency one_period`` on a coarse bracket: the
     real-time columns are printed and the number is the last line."""
-    import subprocess
-    import sys
+    from lab import cli
 
-    if shutil.which("balance-lab") is None and not (ROOT / "lab" / "__main__.py").exists():
-        pytest.skip("no CLI entry point")
-    cmd = [sys.executable, "-m", "lab", "max-impulse", "lqr", "--latency", "one_period"]
-    cmd += ["--low", "0", "--high", "20", "--resolution", "5", "--probes", "2", "--jobs", "1"]
-    cmd += ["--out", str(tmp_path)]
-    res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert res.returncode == 0, res.stderr
-    assert "realtime" in res.stdout and "period_us" in res.stdout
-    assert float(res.stdout.strip().splitlines()[-1]) > 0
-    bad = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "lab",
-            "max-impulse",
-            "lqr",
-            "--latency",
-            "late",
-            "--out",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=120,
-    )
-    assert bad.returncode != 0 and "latency = 'late' is not allowed" in bad.stderr
-    assert "Traceback" not in bad.stderr
+    args = ["max-impulse", "lqr", "--latency", "one_period", "--resolution", "1"]
+    args += ["--high", "12", "--probes", "3", "--out", str(tmp_path), "--jobs", "1"]
+    assert cli.main(args) == 0
+    out = capsys.readouterr().out
+    assert "realtime" in out and "period_us" in out and "one_period" in out
+    value = float(out.strip().splitlines()[-1])
+    # Oracle: the simulator itself with the latency, at the number and 1 N s above
+    model = double_pendulum()
+    lqr = controllers.make("lqr", model)
+    assert simulate(model, lqr, Impulse(value), latency="one_period").recovered
+    assert not simulate(model, lqr, Impulse(value + 1.0), latency="one_period").recovered
+    assert cli.main(["max-impulse", "lqr", "--latency", "late", "--out", str(tmp_path)]) != 0
+    err = capsys.readouterr().err
+    assert "latency = 'late' is not allowed" in err and "Traceback" not in err

@@ -134,6 +134,66 @@ def bench_clqr_backends(repeats: int = 3, impulse_Ns: float = 17.0) -> list[str]
     return lines
 
 
+def per_sample_solve_us(traj, period_s: float) -> np.ndarray:
+    """[us] the measured solve time of each control sample of a trial: ``solve_us``, or
+    for a planner that reports ``solve_s``, its plans (the samples that solved)."""
+    per = max(1, int(round(period_s / traj.meta["record_dt"])))
+    if "solve_us" in traj.info:
+        return np.asarray(traj.info["solve_us"][:-1:per], dtype=float)
+    s = np.asarray(traj.info.get("solve_s", np.zeros(0))[:-1:per], dtype=float) * 1e6
+    return s[s > 0]
+
+
+def solve_time_row(name: str, us, period_s: float, budget_s: float) -> str:
+    """One row of the real-time table: median, p95, p99, max of the per-sample solve
+    time [us], the period and the overruns of ``budget_s``."""
+    us = np.asarray(us, dtype=float)
+    us = us[np.isfinite(us)]
+    if not us.size:
+        return f"{name:<34} no solve time reported"
+    p50, p95, p99 = np.percentile(us, [50, 95, 99])
+    over = int(np.sum(us > budget_s * 1e6))
+    return (
+        f"{name:<34} {p50:11.0f} {p95:11.0f} {p99:11.0f} {us.max():11.0f} "
+        f"{period_s * 1e6:10.0f} {over:5d}/{us.size:<6d}"
+    )
+
+
+# (label, controller, parameters, trials): the sampled controllers timed side by side
+# under one-period latency; a real-time controller adds its own rows here.
+REALTIME_ROWS: list[tuple[str, str, dict, int]] = [
+    ("clqr (osqp, 1.0 s lookahead)", "clqr", {}, 3),
+    ("nmpc (offline planner, its plans)", "nmpc", {}, 1),
+]
+
+
+def bench_realtime(impulse_Ns: float = 17.0, rows=None) -> list[str]:
+    """Per-sample solve time (median, p95, p99, max) of the sampled controllers side by
+    side, over closed-loop ``impulse_Ns`` trials with ``"one_period"`` latency, with
+    the overruns of the one-period budget (:func:`lab.sim.imperfections.latency_budget_s`)."""
+    import controllers
+    from lab.sim.imperfections import latency_budget_s
+
+    model = double_pendulum()
+    lines = [
+        f"per-sample solve time [us], closed-loop {impulse_Ns:g} Ns trials, one_period latency",
+        f"{'controller':<34} {'median':>11} {'p95':>11} {'p99':>11} {'max':>11} "
+        f"{'period':>10} overruns",
+    ]
+    for label, name, params, trials in REALTIME_ROWS if rows is None else rows:
+        if name not in controllers.available():
+            lines.append(f"{label:<34} not registered")
+            continue
+        us: list[float] = []
+        for _ in range(trials):
+            ctrl = controllers.make(name, model, **params)
+            traj = simulate(model, ctrl, Impulse(impulse_Ns), latency="one_period")
+            us.extend(per_sample_solve_us(traj, ctrl.period_s))
+        budget = latency_budget_s("one_period", ctrl.period_s)
+        lines.append(solve_time_row(label, us, ctrl.period_s, budget))
+    return lines
+
+
 def main(repeats: int = 7) -> None:
     jit = "on" if rollout.jit_enabled() else "off"
     print(f"JIT: {jit} (BALANCE_LAB_JIT=0 to compare with CasADi's virtual machine)")
@@ -142,6 +202,8 @@ def main(repeats: int = 7) -> None:
     for line in bench_controllers():
         print(line)
     for line in bench_clqr_backends():
+        print(line)
+    for line in bench_realtime():
         print(line)
 
 
