@@ -114,7 +114,8 @@ def trajectory_metrics(
     sq = (np.asarray(tau, dtype=float) ** 2).sum(axis=1)
     out["effort_N2m2s"] = _f(np.sum(0.5 * (sq[1:] + sq[:-1]) * np.diff(t))) if len(t) > 1 else 0.0
     out.update(solver_stats(info, t, period_s, whole=len(t) == len(traj.t)))
-    out.update(realtime_stats(info, t, traj.meta or {}, period_s, whole=len(t) == len(traj.t)))
+    meta = getattr(traj, "meta", None) or {}  # a duck-typed trajectory may have none
+    out.update(realtime_stats(info, t, meta, period_s, whole=len(t) == len(traj.t)))
     return out
 
 

@@ -6,7 +6,9 @@ Both controller kinds are served (see :mod:`controllers.base`):
   RK4 rollout (:mod:`lab.sim.rollout`); stiff internal states such as the CoP
   regulator's integrated torque (K_tau = 1e4) are integrated together with the plant.
 * sampled: ``control(t, x)`` is called every ``period_s``; between samples the plant
-  runs as a compiled rollout with the torque held (zero-order hold).
+  runs as a compiled rollout with the torque held (zero-order hold).  One loop over
+  the control samples (:func:`_sample_loop`) serves the ideal and the imperfect
+  trials, and holds the queue of commands a latency delays (``latency=``).
 
 Failure detection runs vectorised over the finished trajectory (:mod:`lab.core.failure`).
 """
