@@ -293,3 +293,32 @@ def test_max_impulse_latency_flag(tmp_path, capsys):
     assert cli.main(["max-impulse", "lqr", "--latency", "late", "--out", str(tmp_path)]) != 0
     err = capsys.readouterr().err
     assert "latency = 'late' is not allowed" in err and "Traceback" not in err
+
+
+def test_the_real_time_columns_join_only_tables_with_timing(tmp_path):
+    """A one-case grid study with and without ``[timing]``: the real-time columns and
+    the latency appear only with it; without it the table keeps its old columns."""
+    from lab.engine import runner
+
+    plain = _small()
+    timed = S.from_dict(
+        {
+            "study": {"name": "small-rt-timed"},
+            "disturbance": {"kind": "impulse", "impulse_Ns": [5.0]},
+            "controller": [{"name": "lqr"}],
+            "timing": {"latency": "one_period"},
+        }
+    )
+    tables, _ = runner.run_studies([plain, timed], out=tmp_path, jobs=1)
+    a, b = tables["small-rt"], tables["small-rt-timed"]
+    for col in ("latency", *T.REALTIME_COLUMNS):
+        assert col not in a.columns and col in b.columns
+    row = b.iloc[0]
+    assert row["latency"] == "one_period" and row["period_us"] == 1000.0
+    assert row["realtime"] == "" or (
+        isinstance(row["realtime"], float) and math.isnan(row["realtime"])
+    )
+    assert bool(a.iloc[0]["survived"]) and bool(row["survived"])  # lqr survives 5 N s either way
+    # the one-period trial is not the ideal one: its case and its CoP peak differ
+    assert a.iloc[0]["case_key"] != row["case_key"]
+    assert a.iloc[0]["max_cop_m"] != row["max_cop_m"]
