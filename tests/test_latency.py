@@ -322,3 +322,25 @@ def test_the_real_time_columns_join_only_tables_with_timing(tmp_path):
     # the one-period trial is not the ideal one: its case and its CoP peak differ
     assert a.iloc[0]["case_key"] != row["case_key"]
     assert a.iloc[0]["max_cop_m"] != row["max_cop_m"]
+
+
+def test_an_early_stop_between_records_reports_the_failure_itself(dip):
+    """A 0.2 ms controller (nmpc's period) stopped at its failure: the records are
+    coarser than the period, so the stop falls inside a record's group of periods.
+    The failure reported is the one the full trial reports, not the NaN after the stop
+    (it was 'normal force down to nan N')."""
+    for lat in ("ideal", "one_period"):
+        full = simulate(dip, SampledGain(dip, 2e-4), Impulse(12.0), t_final=0.2, latency=lat)
+        cut = simulate(
+            dip,
+            SampledGain(dip, 2e-4),
+            Impulse(12.0),
+            t_final=0.2,
+            latency=lat,
+            stop_on_failure=True,
+        )
+        assert full.failure == "cop"  # plain LQR loses the foot at 12 N s within ms
+        # the same failure at the same record; the detail's extremes cover only the
+        # intervals simulated before the stop, so they may be narrower
+        assert (cut.failure, cut.failure_time) == (full.failure, full.failure_time)
+        assert "nan" not in cut.failure_detail

@@ -324,8 +324,11 @@ def _decimate(X, tau, mon, info, r: int):
     if r == 1:
         return X, tau, mon, info
     groups = mon.reshape(mon.shape[0], -1, r)
-    reduce = [np.min, np.max, np.min, np.max]  # the order of rollout.MONITOR_NAMES
-    mon = np.vstack([f(g, axis=1) for f, g in zip(reduce, groups)])
+    # the order of rollout.MONITOR_NAMES; fmin/fmax skip the NaN of the intervals not
+    # simulated after an early stop inside a group (equal to min/max on every other
+    # group), so the failure that stopped the trial is the one reported
+    reduce = [np.fmin, np.fmax, np.fmin, np.fmax]
+    mon = np.vstack([f.reduce(g, axis=1) for f, g in zip(reduce, groups)])
     return X[:, ::r], tau[::r], mon, {k: val[::r] for k, val in info.items()}
 
 
