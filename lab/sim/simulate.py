@@ -192,33 +192,7 @@ def simulate(
     actuation = actuation or Actuation()
     latency = check_latency(latency)
     given_sensing = sensing
-    if kind == "sampled":
-        period = controller.period_s
-    elif latency != "ideal" or not (sensing.ideal and actuation.ideal):
-        period = actuation.control_period_s or 1e-3
-    else:
-        period = None  # an ideal continuous trial has no control period
-    lat_s = latency_seconds(latency, period or 0.0)
-    lag = (0, 0, None)
-    if lat_s:
-        lat_steps = int(round(lat_s / dt))
-        if not math.isclose(lat_steps * dt, lat_s, rel_tol=1e-9):
-            raise ValueError(
-                f"latency = {latency!r} is not allowed with dt = {dt!r}: it must be a whole "
-                "number of simulation steps"
-            )
-        if kind == "continuous":
-            n_per = lat_s / period
-            if abs(n_per - round(n_per)) > 1e-9:
-                raise ValueError(
-                    f"latency = {latency!r} is not allowed for a continuous controller sampled "
-                    f"at {period!r} s: it must be a whole number of control periods"
-                )
-            sensing = replace(sensing, delay_s=sensing.delay_s + lat_s)
-        else:
-            n_sub = int(round(period / dt))
-            hold = model.bias(x0[: model.nq], np.zeros(model.nq))
-            lag = (lat_steps // max(n_sub, 1), lat_steps % max(n_sub, 1), hold)
+    period, lat_s, sensing, lag = _timing(model, controller, x0, dt, latency, sensing, actuation)
     if not (sensing.ideal and actuation.ideal):
         X, tau, mon, info, k = _run_imperfect(
             model,
@@ -311,6 +285,40 @@ def simulate(
             "budget_s": latency_budget_s(latency, period) if period else None,
         },
     )
+
+
+def _timing(model, controller, x0, dt, latency, sensing, actuation):
+    """The control period, the latency [s], the sensing and the command queue's
+    ``lag = (delay in periods, remainder in steps, holding torque)`` of a trial.
+    A continuous controller's latency goes into its measurement's delay line."""
+    kind = controller.kind
+    if kind == "sampled":
+        period = controller.period_s
+    elif latency != "ideal" or not (sensing.ideal and actuation.ideal):
+        period = actuation.control_period_s or 1e-3
+    else:
+        period = None  # an ideal continuous trial has no control period
+    lat_s = latency_seconds(latency, period or 0.0)
+    lag = (0, 0, None)
+    if not lat_s:
+        return period, lat_s, sensing, lag
+    lat_steps = int(round(lat_s / dt))
+    if not math.isclose(lat_steps * dt, lat_s, rel_tol=1e-9):
+        raise ValueError(
+            f"latency = {latency!r} is not allowed with dt = {dt!r}: it must be a whole "
+            "number of simulation steps"
+        )
+    if kind == "continuous":
+        n_per = lat_s / period
+        if abs(n_per - round(n_per)) > 1e-9:
+            raise ValueError(
+                f"latency = {latency!r} is not allowed for a continuous controller sampled "
+                f"at {period!r} s: it must be a whole number of control periods"
+            )
+        return period, lat_s, replace(sensing, delay_s=sensing.delay_s + lat_s), lag
+    n_sub = max(int(round(period / dt)), 1)
+    hold = model.bias(x0[: model.nq], np.zeros(model.nq))  # N(q0, 0) of Eq. (1)
+    return period, lat_s, sensing, (lat_steps // n_sub, lat_steps % n_sub, hold)
 
 
 def _piece_steps(n_sub: int, lag) -> int:
