@@ -134,6 +134,16 @@ class ImperfectionSpec:
 
 
 @dataclass(frozen=True)
+class TimingSpec:
+    """``[timing]``: the timing model of every trial (``latency`` of :func:`lab.simulate`:
+    ``"ideal"``, ``"one_period"`` or seconds).  A study with a ``[timing]`` table also
+    gets the real-time columns (``period_us``, ``solve_us_p99``, ``overruns``,
+    ``realtime``)."""
+
+    latency: str | float = "ideal"
+
+
+@dataclass(frozen=True)
 class SimulationSpec:
     """``[simulation]``: the arguments of :func:`lab.simulate`."""
 
@@ -189,6 +199,7 @@ class Study:
     output: OutputSpec = field(default_factory=OutputSpec)
     imperfections: tuple[ImperfectionSpec, ...] = ()  # () = the ideal case only
     plugins: tuple[str, ...] = ()  # imported before the study runs, in every worker
+    timing: TimingSpec | None = None  # None: no [timing] table, the ideal timing
 
     @property
     def kind(self) -> str:
@@ -227,6 +238,8 @@ class Study:
             for i in self.imperfections
         ]
         d["kind"] = self.kind
+        if self.timing is None:  # the resolved config of a study without [timing] is unchanged
+            d.pop("timing")
         return plain(d)
 
 
@@ -514,6 +527,7 @@ def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> 
             )
         seen.add((c.name, c.variant))
     imperfections = _imperfections(top, model, file)
+    timing = _timing(top, file)
     if search is not None and (dist.points or dist.directions != (1.0,)):
         raise ValueError(
             f"{file}: [disturbance] points and directions need a grid study (no [search])"
@@ -534,6 +548,7 @@ def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> 
         output=output,
         imperfections=imperfections,
         plugins=plugins,
+        timing=timing,
     )
 
 
@@ -552,6 +567,22 @@ def _plugins(s: _Table, file: str) -> tuple[str, ...]:
         return tuple(resolve_plugin(x, base) for x in v)
     except ValueError as err:
         raise s.err("plugins", f"= {v!r} is not allowed: {err}") from None
+
+
+def _timing(top: _Table, file: str) -> TimingSpec | None:
+    """``[timing] latency = "ideal" | "one_period" | seconds``."""
+    from lab.sim.imperfections import check_latency
+
+    if "timing" not in top.data:
+        return None
+    t = _Table(top.get("timing", {}, dict), "[timing] ", file)
+    value = t.get("latency", "ideal")
+    try:
+        latency = check_latency(value)
+    except ValueError as err:
+        raise ValueError(f"{file}: [timing] {err}") from None
+    t.finish()
+    return TimingSpec(latency=latency)
 
 
 PLANT_KEYS = ("mass", "length", "com")
