@@ -8,7 +8,7 @@ from controllers.base import Command, ContinuousController, Law, SampledControll
 from controllers.registry import available, default_model, make, parameters, register
 
 # Importing the modules fills the registry.
-from controllers import lqr, saturation, copr, copr_hip, tracking, clqr, nmpc  # noqa: E402,F401  isort: skip
+from controllers import lqr, saturation, copr, copr_hip, tracking, clqr, nmpc, nmpc_rt  # noqa: E402,F401  isort: skip
 
 __all__ = [
     "Command",
