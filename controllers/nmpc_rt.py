@@ -1,6 +1,8 @@
-"""Real-time nonlinear MPC: multiple shooting, one Gauss-Newton SQP step per sample.
+"""Real-time nonlinear MPC: multiple shooting, Gauss-Newton SQP steps per sample (beyond
+the paper).
 
-Every ``period_s`` the controller solves, approximately, the nonlinear program
+Every ``period_s`` (default 5 ms, 200 Hz) the controller solves, approximately, the
+nonlinear program
 
     minimise   sum_{k<N} w_k (x_k' Q x_k + u_k' R u_k) + x_N' P x_N + rho' s
     subject to x_0 = the measured (or predicted) state,
@@ -9,18 +11,19 @@ Every ``period_s`` the controller solves, approximately, the nonlinear program
                every interval (u_k with x_k and with x_{k+1}),
                F_normal >= normal_margin m g at both ends,
                |q_i| <= max_joint_rad - joint_margin_rad and |sum q| <= pi/2 - margin
-               at x_{k+1},
+               at x_{k+1} (the failure criteria's "fall" thresholds),
                |tau_j| <= torque_limit_Nm for the joints above the ankle,
 
 and applies ``u_0``.  The path rows are softened by two slacks per interval (one for
-the force rows, one for the joint rows) with L1 penalties, so that the QP stays
-feasible when the linearisation has no feasible recovery; the torque limit is hard.
+the force rows, one for the joint rows) with L1 penalties ``slack_penalty``, so that
+the QP stays feasible when the linearisation has no feasible recovery; the torque
+limit and the ankle's range are hard.
 
 * **Grid.**  ``intervals`` intervals over ``horizon_s``: ``grid="graded"`` (default)
   makes the first interval one control period (so the plan holds ``u_0`` exactly as
-  the simulator does) and grows the others geometrically to fill the horizon;
-  ``"uniform"`` cuts it evenly.  Each interval is integrated with RK4 in substeps no
-  longer than ``max_step_s``.
+  the simulator does) and grows the others geometrically to fill the horizon (30
+  intervals over 1 s at 5 ms: 5 ms first, 104 ms last); ``"uniform"`` cuts it evenly.
+  Each interval is integrated with RK4 in substeps no longer than ``max_step_s``.
 * **Cost.**  ``Q, R``: Fig. 4's weights (``controllers.lqr.lqr_weights``), per control
   period, so interval k weighs ``w_k = h_k / period_s``.  ``P``: the discrete Riccati
   solution (``scipy.linalg.solve_discrete_are``) of the upright linearisation held
@@ -29,17 +32,21 @@ feasible when the linearisation has no feasible recovery; the torque limit is ha
   are written without a ratio, ``(-tau_0 - lo F_normal) / (m g) >= 0`` and
   ``(tau_0 + hi F_normal) / (m g) >= 0`` with ``F_normal = B + C tau`` from
   ``model.fn.cop_terms``, so they are in metres and well scaled.
-* **Real-time iteration.**  Each sample takes ``sqp_iterations`` full Gauss-Newton
-  steps from the previous plan shifted by one period (states interpolated, torques
-  held; past the horizon the terminal LQR takes over).  The cost is a sum of squares,
-  so its Gauss-Newton Hessian is its exact, constant Hessian; ``lm_damping`` adds a
-  Levenberg-Marquardt term ``lm_damping * I`` (scaled variables) that damps the step:
-  without it the hip torque alternates between samples.
+* **Real-time iteration.**  Each sample takes ``sqp_iterations`` (default 2) full
+  Gauss-Newton steps from the previous plan shifted by one period (states
+  interpolated, torques held; past the horizon the terminal LQR takes over).  The
+  cost is a sum of squares, so its Gauss-Newton Hessian is its exact, constant
+  Hessian; ``lm_damping`` adds a Levenberg-Marquardt term ``lm_damping * I`` (scaled
+  variables) that damps the step.  The fixed point of the iteration is the NLP's KKT
+  point (the damping vanishes with the step).
 * **QP.**  ``casadi.conic`` with ``qp_solver`` ``"hpipm"`` (default; the OCP structure
   N, nx, nu, ng is passed explicitly, ``inf = 1e3``: at HPIPM's default 1e8 every QP
-  ran into its iteration limit), ``"fatrop"`` (same structure), ``"qrqp"`` or
-  ``"osqp"``.  A QP failure never raises: the sample applies the shifted previous
-  plan's first input and records ``fallback = 1``.
+  ran into its iteration limit; mode ``"speed"``: ``"balance"`` and ``"speed_abs"``
+  stall at the exactly-zero QP of upright rest), ``"qrqp"``, ``"osqp"`` or
+  ``"fatrop"`` (see ``lab.bench.bench_nmpc_rt`` for how they compare; CasADi's fatrop
+  interface prints its problem on every solve and its steps were wrong here).  A QP
+  failure never raises: if no QP of the sample succeeded, the sample applies the
+  shifted previous plan's first input and records ``fallback = 1``.
 * **Applied torque.**  The hip torque is clipped to the limit; the ankle torque is
   clamped into the exact Eq. (5) range (``model.fn.ankle_range``, foot shrunk by
   ``clamp_margin_m``) at the state now *and* at the state one hold ahead (the normal
@@ -48,13 +55,25 @@ feasible when the linearisation has no feasible recovery; the torque limit is ha
 * **Latency.**  ``delay_periods``: how many control periods old the measurement is
   (the lab charges computing latency as a one-period measurement delay,
   ``lab.Sensing(delay_s=period_s)``).  The controller predicts the state now through
-  the model with the torques it applied since; 0 uses the measurement as it is.
+  the model with the torques it applied since; 0 (default) uses the measurement as
+  it is.  Without the prediction a one-period delay loses even 24 N s pushes.
+
+Measured (Fig. 4 model, impulse at the torso's middle, foot (-0.1, 0.1), 5 s trials,
+default failure criteria, bisection to 0.1 N s; the bound is 26.2 N s): defaults
+survive 25.34 N s with ideal timing (0.967 of the bound); with a one-period delay
+and ``delay_periods=1``, 25.06 N s (0.957).  At 100 Hz (``period_s=0.01``) with one
+SQP step: 24.64 and (delay) about 24.4 N s.  The limit is the recovery the bound
+finds too (the hip parked at its limit with the CoP on the toe for ~2 s, then a
+stand-up in near free fall): the margins and the two SQP steps decide how close a
+1 s horizon gets to it.
 
 Info per sample: ``solve_us`` (wall time of the whole optimisation in ``control``:
-prediction, QP data, QP solves, clamp and shift), ``solver_ok`` (1 if every QP of the
-sample succeeded), ``fallback``, ``qp_iter`` (QP iterations summed over the SQP
-steps), ``sqp_step`` (largest scaled step of the last SQP iteration), ``slack`` (the
-largest slack of the plan, 0 when the plan meets every margin) and ``tau0_qp``.
+prediction, QP data, QP solves, clamp and shift), ``solve_cpu_us`` (the same, this
+thread's CPU time: on a loaded machine the wall time also counts other processes),
+``solver_ok`` (1 if every QP of the sample succeeded), ``fallback``, ``qp_iter`` (QP
+iterations summed over the SQP steps; 0 where the back-end does not count them),
+``sqp_step`` (largest scaled step of the last SQP iteration), ``slack`` (the largest
+slack of the plan, 0 when the plan meets every margin) and ``tau0_qp``.
 """
 
 from __future__ import annotations
@@ -81,7 +100,6 @@ GRIDS = ("graded", "uniform")
 TORQUE_SCALE_NM = 100.0  # [N m] per unit of a torque decision variable
 SLACK_SCALE = 1e-2  # [m] or [rad] per unit of a slack variable
 COST_SCALE = 1e-6  # the cost's weights (Q ~ 1e6, R ~ 1e2 per (N m)^2) brought to ~1
-N_ROWS = 14  # path rows per interval (see _Builder.stage)
 
 
 def graded_grid(period_s: float, horizon_s: float, intervals: int) -> np.ndarray:
@@ -132,16 +150,16 @@ def _rk4_step(model, x, tau, dt):
 
 
 def _path_rows(model, x0, x1, tau, p):
-    """The 14 path rows of one interval, each >= 0 when met (``p`` = [lo, hi, normal
+    """The path rows of one interval, each >= 0 when met (``p`` = [lo, hi, normal
     margin, joint edge, torso edge]: the shrunk foot [m], the margin [m g], the
     limits [rad]):
 
     * 0-2 and 3-5: the CoP at the heel and toe edges, ``(-tau_0 - lo F) / (m g)`` and
       ``(tau_0 + hi F) / (m g)`` [m], and ``F / (m g) - margin``, with ``F = B + C tau``
       (Eq. 5, ``model.fn.cop_terms``), at the interval's start ``x0`` and end ``x1``;
-    * 6-11: ``edge -+ q_i`` and ``torso -+ sum q`` at ``x1`` [rad];
-    * 12-13: the capture point ``x_CM + dx_CM / sqrt(g / z_CM)`` inside the shrunk
-      foot at ``x1`` [m] (enforced only from ``capture_from_s`` on).
+    * then ``edge -+ q_i`` for the joints above the ankle and ``torso -+ sum q`` at
+      ``x1`` [rad] (the ankle's range is a hard bound on the node states: no push the
+      lab survives comes near it).
     """
     n = model.nq
     mg = model.total_mass_kg * model.g
@@ -153,10 +171,8 @@ def _path_rows(model, x0, x1, tau, p):
         return [(-tau[0] - lo * F) / mg, (tau[0] + hi * F) / mg, F / mg - n_margin]
 
     q = x1[:n]
-    com, dcom = model.fn.com(q, x1[n:])[:2]
-    xi = com[0] + dcom[0] / ca.sqrt(model.g / com[1])
     rows = force(x0) + force(x1)
-    rows += [edge - q, edge + q, torso - ca.sum1(q), torso + ca.sum1(q), xi - lo, hi - xi]
+    rows += [edge - q[1:], edge + q[1:], torso - ca.sum1(q), torso + ca.sum1(q)]
     return ca.vertcat(*rows)
 
 
@@ -207,7 +223,7 @@ def _compiled(model) -> dict:
     rs, u = ca.SX.sym("r", nr), ca.SX.sym("u", nu)
     S = np.zeros((nr, 2))
     S[:6, 0] = SLACK_SCALE  # force rows: the force slack
-    S[6:, 1] = SLACK_SCALE  # joint and capture rows: the joint slack
+    S[6:, 1] = SLACK_SCALE  # joint rows: the joint slack
     y = ca.vertcat(x1, rs + ca.mtimes(ca.DM(S), u[n:]))
     J = ca.vertcat(
         ca.horzcat(Jx, Ju * TORQUE_SCALE_NM, ca.DM.zeros(nx, 2)),
@@ -271,7 +287,7 @@ class RealTimeNMPC:
     def __init__(
         self,
         model,
-        period_s: float = 0.01,
+        period_s: float = 0.005,
         horizon_s: float = 1.0,
         intervals: int = 30,
         grid: str = "graded",
@@ -280,19 +296,18 @@ class RealTimeNMPC:
         R=None,
         terminal_weight: float = 1.0,
         foot_m=(-0.1, 0.1),
-        foot_margin_m: float = 2e-3,
+        foot_margin_m: float = 1e-3,
         clamp_margin_m: float = 5e-4,
-        normal_margin: float = 0.05,
+        normal_margin: float = 0.01,
         max_joint_rad: float = math.pi / 2,  # the failure criteria's fall threshold
-        joint_margin_rad: float = 0.05,
+        joint_margin_rad: float = 0.01,
         torque_limit_Nm: float = 1000.0,  # the recoverability bound's stated hip limit
         slack_penalty: float = 1e3,
-        sqp_iterations: int = 1,
+        sqp_iterations: int = 2,
         lm_damping: float = 1e-4,
         qp_solver: str = "hpipm",
         qp_max_iter: int = 50,
         delay_periods: int = 0,
-        capture_from_s: float | None = None,
     ):
         self.period_s = check_positive("period_s", period_s)
         self.horizon_s = check_positive("horizon_s", horizon_s)
@@ -352,7 +367,6 @@ class RealTimeNMPC:
         self.lm_damping = float(lm_damping)
         self.qp_solver = qp_solver
         self.delay_periods = int(delay_periods)
-        self.capture_from_s = math.inf if capture_from_s is None else float(capture_from_s)
 
         n, nx = model.nq, model.nx
         N = self.intervals
@@ -387,7 +401,8 @@ class RealTimeNMPC:
         )
         nu = n + 2
         self.nx, self.nu = nx, nu
-        self.nz, self.ng = N * (nx + nu) + nx, N * (nx + N_ROWS)
+        self.n_rows = nr = _compiled(model)["n_rows"]
+        self.nz, self.ng = N * (nx + nu) + nx, N * (nx + nr)
         self._n = n
         self._a_sparsity, self._a_perm = self._jacobian_pattern()
         Du = np.diag(np.r_[np.full(n, TORQUE_SCALE_NM), np.ones(2)])  # physical per scaled
@@ -416,15 +431,12 @@ class RealTimeNMPC:
             lbz[i + 1 : i + n] = -self.torque_limit_Nm / TORQUE_SCALE_NM
             ubz[i + 1 : i + n] = self.torque_limit_Nm / TORQUE_SCALE_NM
             lbz[i + n : i + n + 2] = 0.0
+            lbz[i + nu] = -(self.max_joint_rad - self.joint_margin_rad)  # the ankle at k + 1
+            ubz[i + nu] = self.max_joint_rad - self.joint_margin_rad
         self._lbz, self._ubz = lbz, ubz
-        lbg, ubg = [], []
-        for k in range(N):
-            lb_rows = np.zeros(N_ROWS)
-            if self.t_nodes[k + 1] < self.capture_from_s - 1e-9:
-                lb_rows[-2:] = -np.inf  # the capture point is free before capture_from_s
-            lbg += [np.zeros(nx), lb_rows]
-            ubg += [np.zeros(nx), np.full(N_ROWS, np.inf)]
-        self._lbg, self._ubg = np.concatenate(lbg), np.concatenate(ubg)
+        # per interval: the gap (= 0) and the path rows (>= 0)
+        self._lbg = np.tile(np.zeros(nx + nr), N)
+        self._ubg = np.tile(np.r_[np.zeros(nx), np.full(nr, np.inf)], N)
         self._x_idx = np.array(
             [k * (nx + nu) + j for k in range(N + 1) for j in range(nx)]
         ).reshape(N + 1, nx)
@@ -436,9 +448,9 @@ class RealTimeNMPC:
         a_sp = self._a_sparsity
         self._qp_data = self._build_qp_data()
         qp = {"h": self._H.sparsity(), "a": a_sp}
-        struct = dict(N=N, nx=[nx] * (N + 1), nu=[nu] * N + [0], ng=[N_ROWS] * N + [0])
+        struct = dict(N=N, nx=[nx] * (N + 1), nu=[nu] * N + [0], ng=[nr] * N + [0])
         if qp_solver == "hpipm":
-            opts = dict(struct, inf=1e3, hpipm={"iter_max": int(qp_max_iter), "mode": "robust"})
+            opts = dict(struct, inf=1e3, hpipm={"iter_max": int(qp_max_iter), "mode": "speed"})
         elif qp_solver == "fatrop":
             opts = dict(struct, structure_detection="manual", fatrop={"max_iter": int(qp_max_iter)})
         elif qp_solver == "qrqp":
@@ -508,7 +520,7 @@ class RealTimeNMPC:
         of its nonzeros in CasADi's (column-major) order, where it comes from in
         ``[vec(J_all); -1]``."""
         N, nx, nu = self.intervals, self.nx, self.nu
-        nr = nx + N_ROWS
+        nr = nx + self.n_rows
         rows, cols, src = [], [], []
         for k in range(N):
             r0, c0 = k * nr, k * (nx + nu)
@@ -572,7 +584,9 @@ class RealTimeNMPC:
     def plan(self, x, iterations: int | None = None, z0=None):
         """Run ``iterations`` (default ``sqp_iterations``) Gauss-Newton SQP steps from
         ``z0`` (default the current plan) for the state ``x``, without applying or
-        shifting.  Returns ``(z, ok, qp_iter, last_step)``."""
+        shifting.  Returns ``(z, ok, qp_iter, last_step)``; ``ok`` is False if a QP
+        failed (the SQP stops there: ``z`` is the last good iterate) and ``last_step``
+        is NaN if none succeeded."""
         z = self._z.copy() if z0 is None else np.asarray(z0, dtype=float).copy()
         x = np.asarray(x, dtype=float).ravel()
         ok, iters, step = True, 0, math.nan
@@ -614,12 +628,12 @@ class RealTimeNMPC:
     # --- the sampled-controller interface ---------------------------------------------
     def control(self, t: float, x) -> Command:
         y = np.asarray(x, dtype=float).ravel()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         xh = y
         for u_past in list(self._applied)[-self.delay_periods :] if self.delay_periods else []:
             xh = np.asarray(self._hold(xh, u_past)).ravel()
         z, ok, iters, step = self.plan(xh)
-        fallback = not ok
+        fallback = math.isnan(step)  # no QP of this sample succeeded
         if fallback:  # the shifted previous plan, its first input
             z = self._z.copy()
             z[self._x_idx[0]] = xh
@@ -630,8 +644,10 @@ class RealTimeNMPC:
         if self.delay_periods:
             self._applied.append(u.copy())
         solve_us = (time.perf_counter() - t0) * 1e6
+        cpu_us = (time.thread_time() - c0) * 1e6
         info = {
             "solve_us": solve_us,
+            "solve_cpu_us": cpu_us,
             "solver_ok": float(ok),
             "fallback": float(fallback),
             "qp_iter": float(iters),

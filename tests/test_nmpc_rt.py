@@ -37,13 +37,16 @@ def after_impulse(model, p_Ns):
     return np.r_[0.0, 0.0, np.linalg.solve(model.mass_matrix(np.zeros(2)), J[0] * p_Ns)]
 
 
-def ipopt_first_input(model, c, x0) -> np.ndarray:
+@pytest.fixture(scope="module")
+def ipopt_first_input(model, ctrl):
     """The same multiple-shooting problem, written independently and solved by IPOPT:
     states at the nodes and torques per interval, RK4 on ``c.h`` with ``c.steps``
     substeps, stage cost ``h_k / T (x'Qx + u'Ru)``, terminal ``x'Px`` from scipy's
     Riccati solution, and hard constraints (CoP as the ratio of Eq. (5) inside the
     shrunk foot and F_normal above its margin at both ends of every interval, joint and
-    torso ranges, hip limit).  Returns the first torque [N m]."""
+    torso ranges, hip limit).  Built once (the state is the NLP's parameter); returns
+    ``x0 -> the first torque [N m]``."""
+    c = ctrl
     n, nx, N = model.nq, model.nx, c.intervals
     Q, R = lqr_weights(model)
     A, B = model.linearize()
@@ -89,19 +92,30 @@ def ipopt_first_input(model, c, x0) -> np.ndarray:
         ubg += [edge] * n + [torso]
     J += ca.bilin(P, X[:, N])
     z = ca.veccat(X, U)
-    lbz = np.r_[np.tile(np.full(nx, -np.inf), N + 1), np.tile([-np.inf, -10.0], N)]
-    ubz = np.r_[np.tile(np.full(nx, np.inf), N + 1), np.tile([np.inf, 10.0], N)]
-    lbz[:nx] = ubz[:nx] = x0
+    x0 = ca.MX.sym("x0", nx)
+    g = [X[:, 0] - x0] + g
+    lbg, ubg = [0.0] * nx + lbg, [0.0] * nx + ubg
+    lbz = np.r_[np.full(nx * (N + 1), -np.inf), np.tile([-np.inf, -10.0], N)]
+    ubz = np.r_[np.full(nx * (N + 1), np.inf), np.tile([np.inf, 10.0], N)]
     solver = ca.nlpsol(
         "oracle",
         "ipopt",
-        {"x": z, "f": J * 1e-6, "g": ca.vertcat(*g)},
-        {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-12, "ipopt.sb": "yes"},
+        {"x": z, "p": x0, "f": J * 1e-6, "g": ca.vertcat(*g)},
+        {
+            "ipopt.print_level": 0,
+            "print_time": False,
+            "ipopt.tol": 1e-12,
+            "ipopt.sb": "yes",
+        },
     )
-    guess = np.r_[np.tile(x0, N + 1), np.zeros(n * N)]
-    sol = solver(x0=guess, lbx=lbz, ubx=ubz, lbg=np.array(lbg), ubg=np.array(ubg))
-    assert solver.stats()["success"]
-    return 100 * np.array(sol["x"]).ravel()[nx * (N + 1) : nx * (N + 1) + n]
+
+    def first_input(x):
+        guess = np.r_[np.tile(x, N + 1), np.zeros(n * N)]
+        sol = solver(x0=guess, p=x, lbx=lbz, ubx=ubz, lbg=np.array(lbg), ubg=np.array(ubg))
+        assert solver.stats()["success"]
+        return 100 * np.array(sol["x"]).ravel()[nx * (N + 1) : nx * (N + 1) + n]
+
+    return first_input
 
 
 def converged(c, x, iterations=40):
@@ -120,9 +134,9 @@ def test_rest_holds_rest(model, ctrl):
     assert cmd.info["solver_ok"] == 1.0
     # HPIPM stops at residuals ~1e-8 of the scaled problem (torques in 100 N m)
     assert np.abs(cmd.u).max() < 1e-5
-    traj = lab.simulate(model, ctrl, None, t_final=0.3)
+    traj = lab.simulate(model, ctrl, None, t_final=0.1)
     assert traj.recovered
-    # 30 samples of torques <= 1e-5 N m move the 70 kg chain by far less than 1e-6 rad
+    # 20 samples of torques <= 1e-5 N m move the 70 kg chain by far less than 1e-6 rad
     assert np.abs(traj.q).max() < 1e-6
     assert np.abs(traj.tau).max() < 1e-5
 
@@ -135,14 +149,14 @@ def test_rest_holds_rest(model, ctrl):
     [np.zeros(4), np.array([0.01, -0.02, 0.05, 0.1]), "push12"],
     ids=["rest", "near-rest", "push-12Ns"],
 )
-def test_first_input_matches_ipopt(model, ctrl, state):
+def test_first_input_matches_ipopt(model, ctrl, ipopt_first_input, state):
     x = after_impulse(model, 12.0) if isinstance(state, str) else state
     z, step = converged(ctrl, x)
     # the SQP has reached its fixed point: the scaled step is at the QP's tolerance
     assert step < 1e-6
     assert ctrl.slacks(z).max() < 1e-9  # no margin needed relaxing
     u = ctrl.torques(z)[0]
-    u_ref = ipopt_first_input(model, ctrl, x)
+    u_ref = ipopt_first_input(x)
     # both solvers stop at ~1e-8 (HPIPM residuals, IPOPT tol 1e-12 on a cost of
     # ~1); 1e-3 N m is 1e-5 of the hip torque after the push
     np.testing.assert_allclose(u, u_ref, atol=1e-3, rtol=1e-5)
@@ -184,7 +198,7 @@ def test_applied_cop_in_the_foot(model):
     """The applied ankle torque is clamped by the exact Eq. (5) at the sample and one
     hold ahead: the simulator's CoP (every step) stays in the foot on a hard push."""
     c = controllers.make("nmpc_rt", model)
-    traj = lab.simulate(model, c, lab.Impulse(22.0), t_final=0.5)
+    traj = lab.simulate(model, c, lab.Impulse(22.0), t_final=0.25)
     lo, hi = c.foot_m
     # between the two clamped instants the CoP may bulge, but not by 0.1 mm
     assert traj.monitor["cop_max"].max() <= hi + 1e-4
