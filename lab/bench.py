@@ -151,41 +151,55 @@ def bench_nmpc_rt(
     repeats: int = 1,
     impulse_Ns: float = 24.0,
     qp_solvers: tuple[str, ...] = ("hpipm", "qrqp", "osqp"),
+    t_final: float = 1.0,
     **params,
 ) -> list[str]:
-    """Per-sample solve time of ``nmpc_rt`` (info ``solve_us``: the whole optimisation
-    of a ``control`` call) for each QP back-end side by side: median, p95, p99 and max
-    over ``repeats`` closed-loop trials of an ``impulse_Ns`` push with a one-period
-    measurement delay (the lab's charge for computing latency), and how many samples
-    fell back to the previous plan.  ``params`` go to the controller (e.g.
-    ``period_s``, ``sqp_iterations``).  fatrop is left out by default: CasADi's
-    interface to it prints its whole problem to the C stdout on every solve and its
-    QP steps were wrong here."""
+    """Per-sample solve time of ``nmpc_rt`` for each QP back-end side by side: info
+    ``solve_us`` (wall time of the whole optimisation of a ``control`` call) and
+    ``solve_cpu_us`` (its thread's CPU time, which other processes on a shared machine
+    inflate less), median, p95, p99 and max over ``repeats`` closed-loop trials of an
+    ``impulse_Ns`` push, ``t_final`` long (the first second holds the hard QPs, and
+    qrqp takes ~0.1 s a QP), with a one-period measurement delay (the lab's charge for
+    computing latency) that the controller predicts over (``delay_periods=1``); and
+    how many samples fell back to the previous plan.  ``params`` go to the controller
+    (e.g. ``period_s``, ``sqp_iterations``).  fatrop is left out by default: CasADi's
+    interface to it prints its whole problem to the C stdout on every solve and its QP
+    steps were wrong here."""
     import controllers
     from lab.imperfections import Sensing
 
     model = double_pendulum()
     lines = [
         f"nmpc_rt per-sample solve time (info solve_us), {impulse_Ns:g} Ns push, one-period "
-        f"measurement delay, x {repeats}; {params or 'defaults'}"
+        f"measurement delay, {t_final:g} s x {repeats}; {params or 'defaults'}"
     ]
     for solver in qp_solvers:
-        ctrl = controllers.make("nmpc_rt", model, qp_solver=solver, **params)
+        ctrl = controllers.make(
+            "nmpc_rt", model, qp_solver=solver, **{"delay_periods": 1, **params}
+        )
         sensing = Sensing(delay_s=ctrl.period_s)
-        us, fallbacks, survived = [], 0, 0
+        us, cpu, fallbacks, lost = [], [], 0, 0
         for _ in range(repeats):
             traj = simulate(
-                model, ctrl, Impulse(impulse_Ns), sensing=sensing, record_dt=ctrl.period_s
+                model,
+                ctrl,
+                Impulse(impulse_Ns),
+                t_final=t_final,
+                sensing=sensing,
+                record_dt=ctrl.period_s,
             )
             # recorded once per control period; the last record repeats the last sample
             us.extend(traj.info["solve_us"][:-1])
+            cpu.extend(traj.info["solve_cpu_us"][:-1])
             fallbacks += int(traj.info["fallback"][:-1].sum())
-            survived += traj.recovered
-        s = np.asarray(us)
-        p50, p95, p99 = np.percentile(s, [50, 95, 99])
-        lines.append(
-            f"nmpc_rt[{solver}] {1e3 * ctrl.period_s:g} ms period: median {p50:8.0f} us   "
-            f"p95 {p95:8.0f}   p99 {p99:8.0f}   max {s.max():8.0f}   n={len(s)}   "
-            f"fallbacks {fallbacks}   recovered {survived}/{repeats}"
-        )
+            # a short trial may end before rest: only a failure on the way counts
+            lost += traj.failure is not None and traj.failure_time < t_final
+        for label, vals in (("wall", us), ("cpu", cpu)):
+            s = np.asarray(vals)
+            p50, p95, p99 = np.percentile(s, [50, 95, 99])
+            lines.append(
+                f"nmpc_rt[{solver}] {1e3 * ctrl.period_s:g} ms period, {label:>4} us: median "
+                f"{p50:7.0f}   p95 {p95:7.0f}   p99 {p99:7.0f}   max {s.max():7.0f}   "
+                f"n={len(s)}   fallbacks {fallbacks}   lost {lost}/{repeats}"
+            )
     return lines
