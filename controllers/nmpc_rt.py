@@ -405,16 +405,14 @@ class RealTimeNMPC:
         self.nz, self.ng = N * (nx + nu) + nx, N * (nx + nr)
         self._n = n
         self._a_sparsity, self._a_perm = self._jacobian_pattern()
-        Du = np.diag(np.r_[np.full(n, TORQUE_SCALE_NM), np.ones(2)])  # physical per scaled
+        # the Gauss-Newton Hessian of the cost in the scaled variables (torques / 100 N m)
         Hc = np.zeros((self.nz, self.nz))
         gc = np.zeros(self.nz)
         for k in range(N):
             i = k * (nx + nu)
             w = self.h[k] / self.period_s
             Hc[i : i + nx, i : i + nx] = 2 * w * self.Q
-            Hc[i + nx : i + nx + n, i + nx : i + nx + n] = (
-                2 * w * (Du[:n, :n] @ self.R @ Du[:n, :n])
-            )
+            Hc[i + nx : i + nx + n, i + nx : i + nx + n] = 2 * w * TORQUE_SCALE_NM**2 * self.R
             gc[i + nx + n : i + nx + n + 2] = self.slack_penalty
         i = N * (nx + nu)
         Hc[i:, i:] = 2 * self.P
@@ -471,17 +469,19 @@ class RealTimeNMPC:
         return z[self._x_idx]
 
     def torques(self, z=None) -> np.ndarray:
-        """(N, nu) physical torques [N m] of a plan (default: the current one)."""
+        """(N, nq) torques [N m] of a plan (default: the current one)."""
         z = self._z if z is None else z
         return z[self._u_idx[:, : self._n]] * TORQUE_SCALE_NM
 
     def slacks(self, z=None) -> np.ndarray:
+        """(N, 2) slacks of a plan: force rows [m, m g], joint rows [rad]."""
         z = self._z if z is None else z
         return z[self._u_idx[:, self._n :]] * SLACK_SCALE
 
     def _shift(self, z: np.ndarray, dt: float) -> np.ndarray:
         """The plan ``z`` moved ``dt`` later: states interpolated at the node times plus
-        ``dt``, torques held; past the horizon the terminal LQR."""
+        ``dt``, torques held; past the horizon the last state held, with the terminal
+        LQR's torque at it."""
         X, U = self.states(z), z[self._u_idx]
         t_new = self.t_nodes + dt
         T = self.t_nodes[-1]
@@ -489,7 +489,7 @@ class RealTimeNMPC:
         for j in range(self.nx):
             Xn[:, j] = np.interp(t_new, self.t_nodes, X[:, j])
         beyond = t_new > T
-        if beyond.any():  # free response of the terminal LQR, crudely: hold x_N
+        if beyond.any():
             Xn[beyond] = X[-1]
         k = np.searchsorted(self.t_nodes, t_new[:-1] + 1e-12, side="right") - 1
         Un = np.empty_like(U)
