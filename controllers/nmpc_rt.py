@@ -21,8 +21,9 @@ limit and the ankle's range are hard.
 
 * **Grid.**  ``intervals`` intervals over ``horizon_s``: ``grid="graded"`` (default)
   makes the first interval one control period (so the plan holds ``u_0`` exactly as
-  the simulator does) and grows the others geometrically to fill the horizon (30
-  intervals over 1 s at 5 ms: 5 ms first, 104 ms last); ``"uniform"`` cuts it evenly.
+  the simulator does) and grows the others geometrically to fill the horizon (20
+  intervals over 1 s at 5 ms: 5 ms first, 175 ms last; 30 intervals survive the same
+  pushes at ~1.2x the solve time); ``"uniform"`` cuts it evenly.
   Each interval is integrated with RK4 in substeps no longer than ``max_step_s``.
 * **Cost.**  ``Q, R``: Fig. 4's weights (``controllers.lqr.lqr_weights``), per control
   period, so interval k weighs ``w_k = h_k / period_s``.  ``P``: the discrete Riccati
@@ -59,13 +60,18 @@ limit and the ankle's range are hard.
   it is.  Without the prediction a one-period delay loses even 24 N s pushes.
 
 Measured (Fig. 4 model, impulse at the torso's middle, foot (-0.1, 0.1), 5 s trials,
-default failure criteria, bisection to 0.1 N s; the bound is 26.2 N s): defaults
-survive 25.34 N s with ideal timing (0.967 of the bound); with a one-period delay
-and ``delay_periods=1``, 25.06 N s (0.957).  At 100 Hz (``period_s=0.01``) with one
-SQP step: 24.64 and (delay) about 24.4 N s.  The limit is the recovery the bound
-finds too (the hip parked at its limit with the CoP on the toe for ~2 s, then a
-stand-up in near free fall): the margins and the two SQP steps decide how close a
-1 s horizon gets to it.
+default failure criteria, bisection to 0.1 N s; the bound is 26.2 N s): the defaults
+survive 25.34 N s with ideal timing (0.967 of the bound) and, with a one-period
+measurement delay and ``delay_periods=1``, 25.06 N s (0.957).  One SQP step at 200 Hz:
+24.86 N s with the delay; two at 100 Hz (``period_s=0.01``): 25.15 ideal, 24.57 with
+the delay.  The limit is the recovery the bound finds too (the hip parked at its
+limit with the CoP on the toe for ~2 s, then a stand-up in near free fall): pushed
+harder, the push phase ends with a little too much forward momentum, the parked body
+creeps over the toe and the stand-up comes too late.  Solve time per sample (24 N s
+push, delay predicted, each sample replayed five times and the fastest kept, i.e.
+what the optimisation costs when it has a core): median 1.5 ms, p99 2.3 ms of CPU
+time; measured inside a trial on the shared 2-core machine (load 10-15) the wall
+time is several times that.
 
 Info per sample: ``solve_us`` (wall time of the whole optimisation in ``control``:
 prediction, QP data, QP solves, clamp and shift), ``solve_cpu_us`` (the same, this
@@ -289,7 +295,7 @@ class RealTimeNMPC:
         model,
         period_s: float = 0.005,
         horizon_s: float = 1.0,
-        intervals: int = 30,
+        intervals: int = 20,
         grid: str = "graded",
         max_step_s: float = 0.02,
         Q=None,
