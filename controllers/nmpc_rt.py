@@ -45,9 +45,11 @@ limit and the ankle's range are hard.
   ran into its iteration limit; mode ``"speed"``: ``"balance"`` and ``"speed_abs"``
   stall at the exactly-zero QP of upright rest), ``"qrqp"``, ``"osqp"`` or
   ``"fatrop"`` (see ``lab.bench.bench_nmpc_rt`` for how they compare; CasADi's fatrop
-  interface prints its problem on every solve and its steps were wrong here).  A QP
-  failure never raises: if no QP of the sample succeeded, the sample applies the
-  shifted previous plan's first input and records ``fallback = 1``.
+  interface prints its problem on every solve and its steps were wrong here, though
+  it reported success).  A step counts as a success only if the back-end says so and
+  it meets the QP's rows and bounds to ``QP_FEASIBILITY_TOL``.  A QP failure never
+  raises: if no QP of the sample succeeded, the sample applies the shifted previous
+  plan's first input and records ``fallback = 1``.
 * **Applied torque.**  The hip torque is clipped to the limit; the ankle torque is
   clamped into the exact Eq. (5) range (``model.fn.ankle_range``, foot shrunk by
   ``clamp_margin_m``) at the state now *and* at the state one hold ahead (the normal
@@ -106,6 +108,9 @@ GRIDS = ("graded", "uniform")
 TORQUE_SCALE_NM = 100.0  # [N m] per unit of a torque decision variable
 SLACK_SCALE = 1e-2  # [m] or [rad] per unit of a slack variable
 COST_SCALE = 1e-6  # the cost's weights (Q ~ 1e6, R ~ 1e2 per (N m)^2) brought to ~1
+# a QP step is accepted if it meets its linearised rows and bounds to this (scaled
+# units: HPIPM's steps meet them to ~1e-8, OSQP's to ~1e-5 at its default tolerances)
+QP_FEASIBILITY_TOL = 1e-4
 
 
 def graded_grid(period_s: float, horizon_s: float, intervals: int) -> np.ndarray:
@@ -451,6 +456,7 @@ class RealTimeNMPC:
         # --- the QP solver ---------------------------------------------------------
         a_sp = self._a_sparsity
         self._qp_data = self._build_qp_data()
+        self._violation = self._build_violation()
         qp = {"h": self._H.sparsity(), "a": a_sp}
         struct = dict(N=N, nx=[nx] * (N + 1), nu=[nu] * N + [0], ng=[nr] * N + [0])
         if qp_solver == "hpipm":
@@ -575,6 +581,23 @@ class RealTimeNMPC:
             ["g", "a", "lba", "uba", "lbx", "ubx"],
         )
 
+    def _build_violation(self) -> ca.Function:
+        """``violation(a, dz, lba, uba, lbx, ubx)``: how far the step ``dz`` is outside
+        ``lba <= a dz <= uba`` and ``lbx <= dz <= ubx`` (0 if inside)."""
+        a = ca.MX.sym("a", self._a_sparsity)
+        dz = ca.MX.sym("dz", self.nz)
+        lba, uba = ca.MX.sym("lba", self.ng), ca.MX.sym("uba", self.ng)
+        lbx, ubx = ca.MX.sym("lbx", self.nz), ca.MX.sym("ubx", self.nz)
+        r = ca.mtimes(a, dz)
+        v = ca.vertcat(lba - r, r - uba, lbx - dz, dz - ubx, 0)
+        return ca.Function(
+            "nmpc_rt_violation",
+            [a, dz, lba, uba, lbx, ubx],
+            [ca.mmax(v)],
+            ["a", "dz", "lba", "uba", "lbx", "ubx"],
+            ["violation"],
+        )
+
     def _sqp_step(self, z: np.ndarray, x0: np.ndarray):
         grad, a, lba, uba, lbx, ubx = self._qp_data(z, x0)
         try:
@@ -583,7 +606,11 @@ class RealTimeNMPC:
         except RuntimeError:
             return None, False, -1
         dz = np.asarray(sol["x"]).ravel()
+        # a back-end's own success flag is not trusted alone (fatrop's said success
+        # with a wrong step): the step must meet the QP's constraints
+        viol = float(self._violation(a, sol["x"], lba, uba, lbx, ubx))
         ok = bool(stats.get("success", False)) and np.isfinite(dz).all()
+        ok = ok and viol <= QP_FEASIBILITY_TOL
         it = int(stats.get("iter_count", -1))
         return dz, ok, it
 
