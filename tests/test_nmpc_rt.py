@@ -242,3 +242,23 @@ def test_parameters_checked(model):
     ):
         with pytest.raises(ValueError):
             controllers.make("nmpc_rt", model, **bad)
+
+
+def test_a_wrong_qp_step_is_not_accepted(model):
+    """A back-end that reports success with a step outside its QP's constraints (as
+    CasADi's fatrop interface did) is a failed sample: the previous plan applies."""
+    c = controllers.make("nmpc_rt", model)
+    real = c._qp
+
+    class Wrong:
+        def __call__(self, **qp):
+            sol = real(**qp)
+            return {"x": sol["x"] + 1.0}  # one scaled unit off in every variable
+
+        def stats(self):
+            return {"success": True, "iter_count": 1}
+
+    c._qp = Wrong()
+    cmd = c.control(0.0, after_impulse(model, 10.0))
+    assert cmd.info["solver_ok"] == 0.0 and cmd.info["fallback"] == 1.0
+    assert np.isfinite(cmd.u).all()
