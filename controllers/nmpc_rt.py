@@ -96,7 +96,7 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse
 
-from controllers.base import Command
+from controllers.base import Command, SampledController
 from controllers.lqr import lqr_weights
 from controllers.registry import register
 from lab.core.params import HIP_TORQUE_LIMIT_NM, check_foot, check_positive
@@ -290,7 +290,7 @@ def stage_functions(model, h, steps):
 
 
 @register("nmpc_rt")
-class RealTimeNMPC:
+class RealTimeNMPC(SampledController):
     """Real-time-iteration nonlinear MPC (see the module docstring)."""
 
     kind = "sampled"
