@@ -48,6 +48,7 @@ nav:
       - copr_hip: controllers/copr_hip.md
       - tracking: controllers/tracking.md
       - nmpc: controllers/nmpc.md
+      - nmpc_rt: controllers/nmpc_rt.md
   - Studies:
       - The study schema: study-schema.md
       - Running studies: running.md
@@ -55,9 +56,11 @@ nav:
   - The bound: bound.md
   - Robustness: robustness.md
   - Performance: performance.md
+  - Real time: realtime.md
   - How-to:
       - Add a controller variant in your repository: howto/plugin-controller.md
       - Write a study: howto/write-study.md
       - Run on a Dask cluster: howto/dask.md
       - Compare with a recording: howto/compare-recording.md
   - The house: layout.md
+  - Reports from the store: layers.md

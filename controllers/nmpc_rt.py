@@ -44,7 +44,7 @@ limit and the ankle's range are hard.
   N, nx, nu, ng is passed explicitly, ``inf = 1e3``: at HPIPM's default 1e8 every QP
   ran into its iteration limit; mode ``"speed"``: ``"balance"`` and ``"speed_abs"``
   stall at the exactly-zero QP of upright rest), ``"qrqp"``, ``"osqp"`` or
-  ``"fatrop"`` (see ``lab.bench.bench_nmpc_rt`` for how they compare; CasADi's fatrop
+  ``"fatrop"`` (see ``lab.cli.bench.bench_nmpc_rt`` for how they compare; CasADi's fatrop
   interface prints its problem on every solve and its steps were wrong here, though
   it reported success).  A step counts as a success only if the back-end says so and
   it meets the QP's rows and bounds to ``QP_FEASIBILITY_TOL``.  A QP failure never
@@ -61,19 +61,7 @@ limit and the ankle's range are hard.
   the model with the torques it applied since; 0 (default) uses the measurement as
   it is.  Without the prediction a one-period delay loses even 24 N s pushes.
 
-Measured (Fig. 4 model, impulse at the torso's middle, foot (-0.1, 0.1), 5 s trials,
-default failure criteria, bisection to 0.1 N s; the bound is 26.2 N s): the defaults
-survive 25.34 N s with ideal timing (0.967 of the bound) and, with a one-period
-measurement delay and ``delay_periods=1``, 25.06 N s (0.957).  One SQP step at 200 Hz:
-24.86 N s with the delay; two at 100 Hz (``period_s=0.01``): 25.15 ideal, 24.57 with
-the delay.  The limit is the recovery the bound finds too (the hip parked at its
-limit with the CoP on the toe for ~2 s, then a stand-up in near free fall): pushed
-harder, the push phase ends with a little too much forward momentum, the parked body
-creeps over the toe and the stand-up comes too late.  Solve time per sample (24 N s
-push, delay predicted, each sample replayed five times and the fastest kept, i.e.
-what the optimisation costs when it has a core): median 1.5 ms, p99 2.3 ms of CPU
-time; measured inside a trial on the shared 2-core machine (load 10-15) the wall
-time is several times that.
+Measured survival and solve times: ``docs/controllers/nmpc_rt.md`` (and ``balance-lab bench``).
 
 Info per sample: ``solve_us`` (wall time of the whole optimisation in ``control``:
 prediction, QP data, QP solves, clamp and shift), ``solve_cpu_us`` (the same, this
