@@ -122,8 +122,41 @@ REFINE_ROUNDS = 3  # dense check: evenly spaced sub-intervals per interval
 # --------------------------------------------------------------------------------------
 
 
+class OptimalMotion:
+    """The optimal motion of a solved program (:class:`BoundResult`,
+    :class:`lab.analysis.kernel.KernelResult`): the knots of its polynomials in
+    ``knots``, its grid in ``discretization``, dense samples in ``t, q, v, tau, ...``."""
+
+    @property
+    def v0(self) -> np.ndarray:
+        """Joint rates just after the impulse."""
+        return self.knots["S"] @ self.knots["V"][:, 0]
+
+    def state_at(self, t) -> dict[str, np.ndarray]:
+        """q, v, a, tau, f_tangent, f_normal, cop at times ``t`` (shape (len(t), ...))."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        d = self.discretization
+        q, v, a = evaluate_polynomials(self.knots, d, t)
+        out = inverse_dynamics_numeric(self.model, q, v, a)
+        return {"t": t, "q": q, "v": v, "a": a, **out}
+
+    def to_frame(self) -> pd.DataFrame:
+        """The dense optimal trajectory as a tidy DataFrame with unit-suffixed columns."""
+        cols: dict[str, np.ndarray] = {"t_s": self.t}
+        for i in range(self.q.shape[1]):
+            cols[f"q{i}_rad"] = self.q[:, i]
+        for i in range(self.v.shape[1]):
+            cols[f"v{i}_radps"] = self.v[:, i]
+        for i in range(self.tau.shape[1]):
+            cols[f"tau{i}_Nm"] = self.tau[:, i]
+        cols["cop_m"] = self.cop
+        cols["f_normal_N"] = self.f_normal
+        cols["f_tangent_N"] = self.f_tangent
+        return pd.DataFrame(cols)
+
+
 @dataclass(frozen=True, eq=False)
-class BoundResult:
+class BoundResult(OptimalMotion):
     """What :func:`recoverability_bound` found.
 
     ``impulse_Ns`` is the bound.  The optimal trajectory is sampled densely
@@ -153,33 +186,6 @@ class BoundResult:
     options: dict[str, Any]
     knots: dict[str, np.ndarray] = field(repr=False)  # q_k, v_k, c_kj of the polynomials
     model: Any = field(repr=False)
-
-    @property
-    def v0(self) -> np.ndarray:
-        """Joint rates just after the impulse."""
-        return self.knots["S"] @ self.knots["V"][:, 0]
-
-    def state_at(self, t) -> dict[str, np.ndarray]:
-        """q, v, a, tau, f_tangent, f_normal, cop at times ``t`` (shape (len(t), ...))."""
-        t = np.atleast_1d(np.asarray(t, dtype=float))
-        d = self.discretization
-        q, v, a = evaluate_polynomials(self.knots, d, t)
-        out = inverse_dynamics_numeric(self.model, q, v, a)
-        return {"t": t, "q": q, "v": v, "a": a, **out}
-
-    def to_frame(self) -> pd.DataFrame:
-        """The dense optimal trajectory as a tidy DataFrame with unit-suffixed columns."""
-        cols: dict[str, np.ndarray] = {"t_s": self.t}
-        for i in range(self.q.shape[1]):
-            cols[f"q{i}_rad"] = self.q[:, i]
-        for i in range(self.v.shape[1]):
-            cols[f"v{i}_radps"] = self.v[:, i]
-        for i in range(self.tau.shape[1]):
-            cols[f"tau{i}_Nm"] = self.tau[:, i]
-        cols["cop_m"] = self.cop
-        cols["f_normal_N"] = self.f_normal
-        cols["f_tangent_N"] = self.f_tangent
-        return pd.DataFrame(cols)
 
     def summary(self) -> str:
         o = self.options
@@ -309,6 +315,59 @@ def recoverability_bound(
     :class:`BoundResult` starts from that solution (any grid); None from rest.
     """
     t0 = time.perf_counter()
+    setup = _setup(
+        model,
+        foot,
+        friction=friction,
+        joint_range_rad=joint_range_rad,
+        torque_limit_Nm=torque_limit_Nm,
+        hip_locked=hip_locked,
+        min_normal_N=min_normal_N,
+        torso_above_horizontal=torso_above_horizontal,
+        horizon_s=horizon_s,
+        intervals=intervals,
+        degree=degree,
+        points_per_interval=points_per_interval,
+        check_tol=check_tol,
+        criteria=criteria,
+    )
+    link = model.check_link(disturbance_point[0])
+    at = float(disturbance_point[1])
+    if not 0.0 <= at <= 1.0:
+        raise ValueError(f"disturbance_point = {disturbance_point!r}: 'at' must lie in [0, 1]")
+    free = setup["free"]
+    v_unit = impulse_velocity(model, (link, at), free)[free]
+    w0 = _initial_guess(model, setup["d"], free, warm_start, warm_start_impulse_Ns, v_unit)
+    solved = _solve(
+        model, setup, None, v_unit, w0, ipopt_options, check_per_interval, check_tol, refine_rounds
+    )
+    return BoundResult(
+        impulse_Ns=solved.pop("scale"),
+        wall_time_s=time.perf_counter() - t0,
+        options={"model": model.name, "disturbance_point": (link, at), **solved.pop("options")},
+        **solved,
+    )
+
+
+def _setup(
+    model,
+    foot,
+    *,
+    friction,
+    joint_range_rad,
+    torque_limit_Nm,
+    hip_locked,
+    min_normal_N,
+    torso_above_horizontal,
+    horizon_s,
+    intervals,
+    degree,
+    points_per_interval,
+    check_tol,
+    criteria,
+) -> dict:
+    """The checked constraints, the grid and the path function shared by the bound and
+    :func:`lab.analysis.kernel.kernel_ray` (their keywords, module docstring)."""
     criteria = criteria or FailureCriteria()
     lo_f, hi_f = check_foot("foot", foot)
     if friction is None:  # one rule with the simulator: the criteria's cone, if any
@@ -321,10 +380,6 @@ def recoverability_bound(
         if torso_above_horizontal is None
         else bool(torso_above_horizontal)
     )
-    link = model.check_link(disturbance_point[0])
-    at = float(disturbance_point[1])
-    if not 0.0 <= at <= 1.0:
-        raise ValueError(f"disturbance_point = {disturbance_point!r}: 'at' must lie in [0, 1]")
     if points_per_interval is None:
         points_per_interval = 2 * int(degree) + 1
     d = Discretization(float(horizon_s), int(intervals), int(degree), int(points_per_interval))
@@ -333,19 +388,46 @@ def recoverability_bound(
     if hip_locked and n == 1:
         raise ValueError("hip_locked = True is not allowed for a one-link model: it has no hip")
     free = list(range(n - 1)) if hip_locked else list(range(n))
-    S = np.eye(n)[:, free]
     limits = _torque_limits(model, torque_limit_Nm)
     if hip_locked:
         limits[n - 1] = None  # the weld carries whatever torque it must
     ranges = _joint_ranges(model, joint_range_rad, criteria)
-    v_unit = impulse_velocity(model, (link, at), free)[free]
     mg = model.total_mass_kg * model.g
-    path_fn, lbg_pt, ubg_pt = path_function(
-        model, (lo_f, hi_f), friction, min_normal, limits, ranges, torso, mg
-    )
-    problem = _Problem(model, d, S, v_unit, path_fn, lbg_pt, ubg_pt, ipopt_options)
+    return {
+        "foot": (lo_f, hi_f),
+        "friction": friction,
+        "min_normal": min_normal,
+        "torso": torso,
+        "d": d,
+        "free": free,
+        "limits": limits,
+        "ranges": ranges,
+        "hip_locked": bool(hip_locked),
+        "mg": mg,
+    }
 
-    w0 = _initial_guess(model, d, free, warm_start, warm_start_impulse_Ns, v_unit)
+
+def _solve(
+    model, setup, q_unit, v_unit, w0, ipopt_options, check_per_interval, check_tol, refine_rounds
+) -> dict:
+    """Maximise the scale ``P`` of the start state ``q(0) = P q_unit, v(0) = P v_unit``
+    (free joints; ``q_unit = None``: upright) over motions back to upright rest, with the
+    dense check's refinement rounds; the fields of a result, ``scale`` for the optimum."""
+    d, free = setup["d"], setup["free"]
+    S = np.eye(model.nq)[:, free]
+    lo_f, hi_f = setup["foot"]
+    limits = setup["limits"]
+    path_fn, lbg_pt, ubg_pt = path_function(
+        model,
+        (lo_f, hi_f),
+        setup["friction"],
+        setup["min_normal"],
+        limits,
+        setup["ranges"],
+        setup["torso"],
+        setup["mg"],
+    )
+    problem = _Problem(model, d, S, v_unit, path_fn, lbg_pt, ubg_pt, ipopt_options, q_unit)
     extra = np.zeros((0, 2))  # (interval, s) of the points added by the dense check
     iterations, rounds, lam = 0, 0, None
     while True:
@@ -360,15 +442,13 @@ def recoverability_bound(
         w0, rounds = wv, rounds + 1
 
     options = {
-        "model": model.name,
-        "disturbance_point": (link, at),
         "foot_m": (lo_f, hi_f),
-        "friction": friction,
-        "joint_range_rad": ranges,
+        "friction": setup["friction"],
+        "joint_range_rad": setup["ranges"],
         "torque_limit_Nm": limits,
-        "hip_locked": bool(hip_locked),
-        "min_normal_N": min_normal,
-        "torso_above_horizontal": torso,
+        "hip_locked": setup["hip_locked"],
+        "min_normal_N": setup["min_normal"],
+        "torso_above_horizontal": setup["torso"],
         "check_per_interval": int(check_per_interval),
         "check_tol": float(check_tol),
         "added_points": len(extra),
@@ -376,25 +456,24 @@ def recoverability_bound(
     }
     dense = dense_check(model, knots, d, (lo_f, hi_f), limits, int(check_per_interval))
     dense["max_scaled_violation"] = float(worst[:, 2].max()) if len(worst) else 0.0
-    return BoundResult(
-        impulse_Ns=float(wv[0]),
-        success=bool(stats["success"]),
-        status=str(stats["return_status"]),
-        iterations=iterations,
-        wall_time_s=time.perf_counter() - t0,
-        discretization=d,
-        options=options,
-        knots=knots,
-        model=model,
+    return {
+        "scale": float(wv[0]),
+        "success": bool(stats["success"]),
+        "status": str(stats["return_status"]),
+        "iterations": iterations,
+        "discretization": d,
+        "options": options,
+        "knots": knots,
+        "model": model,
         **dense,
-    )
+    }
 
 
 class _Problem:
     """The NLP of the module docstring on one grid; :meth:`solve` takes the extra
     constraint points as (interval, s) rows."""
 
-    def __init__(self, model, d, S, v_unit, path_fn, lbg_pt, ubg_pt, ipopt_options):
+    def __init__(self, model, d, S, v_unit, path_fn, lbg_pt, ubg_pt, ipopt_options, q_unit=None):
         self.model, self.d, self.S = model, d, S
         self.path_fn, self.lbg_pt, self.ubg_pt = path_fn, lbg_pt, ubg_pt
         nf, N, p, h = S.shape[1], d.intervals, d.degree, d.h_s
@@ -410,7 +489,7 @@ class _Problem:
         self.g_eq = ca.vertcat(
             ca.vec(Qk[:, 1:] - q_end),
             ca.vec((Vk[:, 1:] - v_end) * h),  # scaled to radians, like the q rows
-            Qk[:, 0],
+            Qk[:, 0] if q_unit is None else Qk[:, 0] - ca.DM(q_unit) * self.P,
             (Vk[:, 0] - ca.DM(v_unit) * self.P) * h,
             Qk[:, N],
             Vk[:, N] * h,

@@ -113,3 +113,128 @@ class RigidPendulum:
         )
         w0 = math.sqrt(2.0 * m * g / I * integral)
         return I * w0 / self.lever_m
+
+
+# --------------------------------------------------------------------------------------
+# The hip-locked kernel in the (ankle angle, ankle rate) plane, and the LIP's
+# capture region
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class HipLockedKernel:
+    """The states ``(q, q')`` of the rigid pendulum (:class:`RigidPendulum`, the hip
+    locked) from which some CoP history in ``foot`` returns to upright rest, built
+    without the nonlinear program.
+
+    With the CoP at ``c`` the pendulum obeys (Eq. 5's normal force ``F = m (g + z'')``,
+    ``z = l cos q``)::
+
+        (I - c m l sin q) q'' = m g (l sin q - c) + c m l cos q q'^2.
+
+    The front edge ``c = hi`` brakes a forward fall most (for ``I > hi m l``) and holds
+    the body at ``q_hi = asin(hi / l)`` at best; so the kernel's upper boundary is the
+    stable manifold of that equilibrium under ``c = hi``: the states from which braking
+    at the CoP limit arrives at ``(q_hi, 0)``.  On it ``u = q'^2 / 2`` obeys the linear
+    ODE ``du/dq = [m g (l sin q - c) + 2 c m l cos q u] / (I - c m l sin q)``, ``u(q_hi)
+    = 0``, integrated with :func:`scipy.integrate.solve_ivp` both ways from ``q_hi``
+    (``q' > 0`` left of it, ``q' < 0`` right of it).  The lower boundary is the same
+    with ``c = lo``.  The kernel is the band between them, cut at ``|q| <= max_q``
+    (the joint range); the states on the boundary take infinitely long, so over a
+    finite horizon ``T`` the program's kernel is smaller by about ``3 e^(-w T)``.
+    """
+
+    pendulum: RigidPendulum
+    foot: tuple[float, float]
+    max_q_rad: float
+    _grid: tuple = ()
+
+    @classmethod
+    def from_model(cls, model, foot=(-0.1, 0.1), max_q_rad=math.pi / 2) -> HipLockedKernel:
+        lo, hi = (float(x) for x in foot)
+        if not lo < 0.0 < hi:
+            raise ValueError(f"foot = {foot!r} is not allowed: it must be (lo, hi), lo < 0 < hi")
+        rp = RigidPendulum.from_model(model)
+        if max(-lo, hi) >= rp.com_m:
+            raise ValueError(f"foot = {foot!r} is not allowed: |edge| must be < l = {rp.com_m}")
+        check_positive("max_q_rad", max_q_rad)
+        out = cls(rp, (lo, hi), float(max_q_rad))
+        object.__setattr__(out, "_grid", (out._manifold(hi), out._manifold(lo)))
+        return out
+
+    def _manifold(self, c):
+        """(q grid, u(q)) on [-max_q, max_q] of the stable manifold of ``(asin(c/l), 0)``
+        under the CoP at ``c``."""
+        from scipy.integrate import solve_ivp
+
+        p = self.pendulum
+        I, m, l, g = p.inertia_kgm2, p.mass_kg, p.com_m, p.g
+        qs = math.asin(c / l)
+
+        def rhs(q, u):
+            return [
+                (m * g * (l * math.sin(q) - c) + 2 * c * m * l * math.cos(q) * u[0])
+                / (I - c * m * l * math.sin(q))
+            ]
+
+        parts = []
+        for end in (-self.max_q_rad, self.max_q_rad):
+            n = 4001
+            grid = np.linspace(qs, end, n)
+            # rtol 1e-10: the ODE is smooth and linear in u; far below the 1 % compared
+            sol = solve_ivp(rhs, (qs, end), [0.0], t_eval=grid, rtol=1e-10, atol=1e-14)
+            parts.append((sol.t, np.maximum(sol.y[0], 0.0)))
+        q = np.concatenate([parts[0][0][::-1], parts[1][0][1:]])
+        u = np.concatenate([parts[0][1][::-1], parts[1][1][1:]])
+        return q, u, qs
+
+    def boundary(self, edge: str = "front"):
+        """(q, q') [rad, rad/s] of the upper (``"front"``: CoP at the toe) or lower
+        (``"back"``) boundary on ``[-max_q, max_q]``."""
+        q, u, qs = self._grid[0 if edge == "front" else 1]
+        return q, np.sign(qs - q) * np.sqrt(2.0 * u)
+
+    def margin(self, q, v) -> float:
+        """> 0 inside the kernel, < 0 outside: the smallest of the rate margins to the two
+        boundaries [rad/s] and the joint-range margin [rad]."""
+        qf, vf = self.boundary("front")
+        qb, vb = self.boundary("back")
+        return min(
+            float(np.interp(q, qf, vf)) - v,
+            v - float(np.interp(q, qb, vb)),
+            self.max_q_rad - abs(q),
+        )
+
+    def ray_scale(self, q_dir: float, v_dir: float, s_max: float = 1e3) -> float:
+        """The largest ``s`` with ``(s q_dir, s v_dir)`` inside: the first sign change of
+        :meth:`margin` along the ray (scanned, then bisected by ``brentq``)."""
+        from scipy.optimize import brentq
+
+        if not (math.isfinite(q_dir) and math.isfinite(v_dir)) or (q_dir == 0 and v_dir == 0):
+            raise ValueError(f"(q_dir, v_dir) = {(q_dir, v_dir)!r}: must be finite and nonzero")
+        f = lambda s: self.margin(s * q_dir, s * v_dir)  # noqa: E731
+        s_edge = min(s_max, self.max_q_rad / abs(q_dir) if q_dir else s_max)
+        grid = np.linspace(0.0, s_edge, 2001)[1:]
+        vals = np.array([f(s) for s in grid])
+        out = np.nonzero(vals <= 0)[0]
+        if len(out) == 0:
+            return float(s_edge)
+        k = out[0]
+        a = grid[k - 1] if k else 0.0
+        # xtol: 1e-12 of the scale, far below the 1 % compared
+        return float(brentq(f, a, grid[k], xtol=1e-12 * grid[k]))
+
+
+def lip_capture_scale(
+    q_dir: float, v_dir: float, com_height_m: float, foot=(-0.1, 0.1), g: float = 9.81
+) -> float:
+    """The largest ``s`` with ``(s q_dir, s v_dir)`` (ankle angle, rate; the CoM at
+    ``x = z_c q``) in the linear inverted pendulum's capture region
+    ``lo <= x + x'/w <= hi``, ``w = sqrt(g / z_c)``; ``inf`` along the region's strip."""
+    z = check_positive("com_height_m", com_height_m)
+    w = math.sqrt(check_positive("g", g) / z)
+    lo, hi = (float(x) for x in foot)
+    xi = z * (q_dir + v_dir / w)  # the capture point per unit s
+    if xi > 0:
+        return hi / xi
+    if xi < 0:
+        return lo / xi
+    return math.inf

@@ -1,0 +1,246 @@
+"""The recoverable-state kernel along a ray of the state space.
+
+:func:`kernel_ray` solves the recoverability bound's program (:mod:`lab.analysis.bound`)
+with its start generalised from "an impulse at a point from upright rest" to "a start
+state on a ray"::
+
+    maximize    s                                        dimensionless (units of d)
+    over        s and a joint trajectory q(t), 0 <= t <= T
+    subject to  q(0) = s d_q,  v(0) = s d_v               x(0) = x_rest + s d, d = [d_q; d_v]
+                q(T) = 0,  v(T) = 0                       back at upright rest
+                (and every path constraint of the bound: Eq. (1) for tau, Eq. (5)'s CoP in
+                the foot and foot loaded, optional friction cone, joint and torso ranges,
+                the stated hip-torque limit)
+
+The bound is the special case ``d = [0; M^-1 J_p^T (1, 0)]`` (:func:`impulse_direction`),
+where ``s`` is the impulse in N s.  Both programs are built and solved by one function
+(``lab.analysis.bound._solve``), so grid, dense check and refinement rounds are shared.
+
+The largest ``s`` is the distance, along the ray, to the boundary of the set of states
+from which some admissible torque history returns to upright rest within the horizon
+(the kernel).  Reading it as "the kernel along the ray" assumes the kernel is
+star-shaped from rest along that ray: every ``s' < s`` is recoverable too.  IPOPT finds
+a local optimum, so ``scale`` is the best recovery found: a lower estimate of the true
+boundary up to the discretization (module docstring of :mod:`lab.analysis.bound`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from lab.analysis.bound import (
+    CHECK_PER_INTERVAL,
+    CHECK_TOL,
+    DEFAULT_DEGREE,
+    DEFAULT_HORIZON_S,
+    DEFAULT_INTERVALS,
+    REFINE_ROUNDS,
+    OptimalMotion,
+    _setup,
+    _solve,
+)
+from lab.core.failure import FailureCriteria
+from lab.core.params import HIP_TORQUE_LIMIT_NM
+from lab.trajopt.transcription import (
+    Discretization,
+    hermite_from_samples,
+    impulse_velocity,
+    pack,
+)
+
+
+@dataclass(frozen=True, eq=False)
+class KernelResult(OptimalMotion):
+    """What :func:`kernel_ray` found: ``scale`` is the largest ``s`` found with
+    ``x(0) = s direction`` recoverable; the optimal motion as in
+    :class:`lab.analysis.bound.BoundResult` (dense samples ``t, q, v, tau, cop,
+    f_normal, f_tangent``, :meth:`state_at`, :meth:`to_frame`)."""
+
+    scale: float
+    success: bool
+    status: str
+    iterations: int
+    wall_time_s: float
+    discretization: Discretization
+    direction: np.ndarray
+    t: np.ndarray
+    q: np.ndarray
+    v: np.ndarray
+    tau: np.ndarray
+    cop: np.ndarray
+    f_normal: np.ndarray
+    f_tangent: np.ndarray
+    friction_needed: float
+    min_normal_N: float
+    max_cop_violation_m: float
+    max_torque_ratio: float
+    max_scaled_violation: float
+    options: dict[str, Any]
+    knots: dict[str, np.ndarray] = field(repr=False)
+    model: Any = field(repr=False)
+
+    @property
+    def x0(self) -> np.ndarray:
+        """The start state ``[q; v]`` on the kernel's boundary, ``scale * direction``."""
+        return self.scale * self.direction
+
+    def summary(self) -> str:
+        o = self.options
+        mu = "none" if o["friction"] is None else f"{o['friction']:g}"
+        return "\n".join(
+            [
+                f"model {o['model']}, direction {np.array2string(self.direction, precision=4)}"
+                f", foot {o['foot_m']} m, friction {mu}, hip locked {o['hip_locked']}, "
+                f"torque limits {o['torque_limit_Nm']} N m",
+                f"discretization: {self.discretization.describe()}",
+                f"solver: IPOPT {self.status} after {self.iterations} iterations, "
+                f"{self.wall_time_s:.2f} s wall",
+                f"dense check: largest scaled excess {self.max_scaled_violation:.1e}, "
+                f"friction needed {self.friction_needed:.3f}, min F_normal "
+                f"{self.min_normal_N:.1f} N, max |tau|/limit {self.max_torque_ratio:.3f}",
+                f"start state x0 = {np.array2string(self.x0, precision=4)}",
+            ]
+        )
+
+
+def impulse_direction(model, disturbance_point=(-1, 0.5), hip_locked: bool = False):
+    """``[0; M^-1 J_p^T (1, 0)]``: the ray of the states a horizontal impulse at
+    ``disturbance_point`` leaves behind, ``s`` in N s (the bound's start)."""
+    n = model.nq
+    free = list(range(n - 1)) if hip_locked else None
+    return np.concatenate([np.zeros(n), impulse_velocity(model, disturbance_point, free)])
+
+
+def kernel_ray(
+    model,
+    direction,
+    *,
+    foot: tuple[float, float] = (-0.1, 0.1),
+    friction: float | None = None,
+    joint_range_rad: Sequence[tuple[float, float] | None] | None = None,
+    torque_limit_Nm: float | Sequence[float | None] | None = HIP_TORQUE_LIMIT_NM,
+    hip_locked: bool = False,
+    min_normal_N: float | None = None,
+    torso_above_horizontal: bool | None = None,
+    horizon_s: float = DEFAULT_HORIZON_S,
+    intervals: int = DEFAULT_INTERVALS,
+    degree: int = DEFAULT_DEGREE,
+    points_per_interval: int | None = None,
+    check_per_interval: int = CHECK_PER_INTERVAL,
+    check_tol: float = CHECK_TOL,
+    refine_rounds: int = REFINE_ROUNDS,
+    criteria: FailureCriteria | None = None,
+    warm_start: str | OptimalMotion | None = None,
+    warm_start_scale: float | None = None,
+    ipopt_options: dict | None = None,
+) -> KernelResult:
+    """The largest ``s`` such that from ``x(0) = x_rest + s direction`` (``direction``
+    a vector ``[d_q; d_v]`` of length ``2 nq``; upright rest is ``x_rest = 0``) some
+    admissible torque history returns ``model`` to upright rest within ``horizon_s``.
+
+    The constraints are the keywords of :func:`lab.analysis.bound.recoverability_bound`,
+    with the same defaults.  With ``hip_locked`` the direction's hip entries (angle and
+    rate) must be zero.
+
+    ``warm_start``: None starts IPOPT from rest with the first knot at the start state of
+    ``warm_start_scale`` (default: a start 0.1 rad or 0.3 rad/s away from rest); a
+    result of this function or of the bound (any grid, any direction: its motion, with
+    its first knot moved onto this ray) warm-starts from a neighbouring ray; a controller
+    name starts from that controller's simulated response from the start state.
+    """
+    t0 = time.perf_counter()
+    n = model.nq
+    dvec = np.asarray(direction, dtype=float).ravel()
+    if dvec.shape != (2 * n,) or not np.isfinite(dvec).all() or not np.any(dvec):
+        raise ValueError(
+            f"direction = {direction!r} is not allowed: it must be a finite, nonzero vector "
+            f"[q; v] of length {2 * n} for model {model.name!r}"
+        )
+    setup = _setup(
+        model,
+        foot,
+        friction=friction,
+        joint_range_rad=joint_range_rad,
+        torque_limit_Nm=torque_limit_Nm,
+        hip_locked=hip_locked,
+        min_normal_N=min_normal_N,
+        torso_above_horizontal=torso_above_horizontal,
+        horizon_s=horizon_s,
+        intervals=intervals,
+        degree=degree,
+        points_per_interval=points_per_interval,
+        check_tol=check_tol,
+        criteria=criteria,
+    )
+    free = setup["free"]
+    locked = [i for i in range(n) if i not in free]
+    if locked and (np.any(dvec[locked]) or np.any(dvec[[n + i for i in locked]])):
+        raise ValueError(
+            f"direction = {direction!r} is not allowed with hip_locked = True: the locked "
+            f"joint's angle and rate (entries {locked[0]} and {n + locked[0]}) must be 0"
+        )
+    q_unit, v_unit = dvec[:n][free], dvec[n:][free]
+    if warm_start_scale is None:
+        warm_start_scale = _default_scale(dvec, n)
+    elif not (math.isfinite(warm_start_scale) and warm_start_scale > 0):
+        raise ValueError(f"warm_start_scale = {warm_start_scale!r} is not allowed: it must be > 0")
+    w0 = _guess(model, setup["d"], free, warm_start, warm_start_scale, q_unit, v_unit)
+    solved = _solve(
+        model,
+        setup,
+        q_unit if np.any(q_unit) else None,
+        v_unit,
+        w0,
+        ipopt_options,
+        check_per_interval,
+        check_tol,
+        refine_rounds,
+    )
+    return KernelResult(
+        wall_time_s=time.perf_counter() - t0,
+        direction=dvec,
+        options={"model": model.name, "direction": dvec.tolist(), **solved.pop("options")},
+        **solved,
+    )
+
+
+def _default_scale(dvec, n) -> float:
+    """A start 0.1 rad (or 0.3 rad/s) from rest: well inside the kernel of Fig. 4."""
+    return 1.0 / max(np.abs(dvec[:n]).max() / 0.1, np.abs(dvec[n:]).max() / 0.3)
+
+
+def _guess(model, d, free, warm_start, scale, q_unit, v_unit):
+    nf = len(free)
+    if isinstance(warm_start, OptimalMotion):
+        t = np.linspace(0.0, d.horizon_s, 20 * d.intervals + 1)
+        t_old = np.clip(t, 0.0, warm_start.discretization.horizon_s)
+        st = warm_start.state_at(t_old)
+        Q, V, C = hermite_from_samples(t, st["q"], st["v"], d, free)
+        s = getattr(warm_start, "scale", None)
+        s = warm_start.impulse_Ns if s is None else s
+        Q[:, 0], V[:, 0] = q_unit * s, v_unit * s  # its first knot, moved onto this ray
+        return pack(s, Q, V, C)
+    if warm_start is None:
+        Q = np.zeros((nf, d.intervals + 1))
+        V = np.zeros_like(Q)
+        Q[:, 0], V[:, 0] = q_unit * scale, v_unit * scale
+        return pack(scale, Q, V, np.zeros((d.intervals, d.degree - 1, nf)))
+    import controllers  # only this warm start needs the controllers
+    from lab.sim.simulate import simulate
+
+    x0 = np.zeros(2 * model.nq)
+    x0[free] = q_unit * scale
+    x0[[model.nq + i for i in free]] = v_unit * scale
+    t_final = math.ceil(d.horizon_s / 1e-3) * 1e-3
+    ctrl = controllers.make(str(warm_start), model)
+    tr = simulate(model, ctrl, None, t_final=t_final, x0=x0)
+    q, v = np.nan_to_num(tr.q), np.nan_to_num(tr.v)  # a fallen trial's record may be NaN
+    Q, V, C = hermite_from_samples(tr.t, q, v, d, free)
+    Q[:, 0], V[:, 0] = q_unit * scale, v_unit * scale
+    return pack(scale, Q, V, C)
