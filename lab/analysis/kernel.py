@@ -109,6 +109,46 @@ class KernelResult(OptimalMotion):
         )
 
 
+SLICES = ("push", "lean")
+
+
+def slice_basis(model, slice_name: str, foot=(-0.1, 0.1)) -> np.ndarray:
+    """(2 nq, 2): the state ``[q; v]`` per unit of the slice's scaled coordinates (a, b).
+
+    * ``"push"`` (every push): ``a = v_ankle``, ``b = v_hip`` [rad/s] from upright
+      posture; a horizontal impulse ``P`` at the torso middle leaves ``a = b = 0.0122 P``.
+    * ``"lean"`` (lean and sway): ``a = q_ankle / (d / l)``, ``b = v_ankle / (w d / l)``,
+      hip straight and at rest, with ``d`` the foot's front edge, ``l`` the centre of
+      mass's height and ``w = sqrt(m g l / I)`` of the hip-locked body
+      (:class:`lab.analysis.references.RigidPendulum`): the linearized hip-locked
+      kernel is then the strip ``|a + b| <= 1``.
+    """
+    from lab.analysis.references import RigidPendulum
+
+    n = model.nq
+    B = np.zeros((2 * n, 2))
+    if slice_name == "push":
+        if n < 2:
+            raise ValueError(f"slice = 'push' is not allowed for model {model.name!r}: no hip")
+        B[n, 0], B[n + 1, 1] = 1.0, 1.0
+    elif slice_name == "lean":
+        rp = RigidPendulum.from_model(model)
+        d = float(foot[1])
+        B[0, 0] = d / rp.com_m
+        B[n, 1] = rp.omega_rps * d / rp.com_m
+    else:
+        raise ValueError(f"slice = {slice_name!r} is not allowed: choose one of {SLICES}")
+    return B
+
+
+def slice_direction(model, slice_name: str, angle_rad: float, foot=(-0.1, 0.1)) -> np.ndarray:
+    """The state-space direction of the ray at ``angle_rad`` in the slice's scaled
+    coordinates: ``slice_basis @ (cos, sin)``."""
+    return slice_basis(model, slice_name, foot) @ np.array(
+        [math.cos(angle_rad), math.sin(angle_rad)]
+    )
+
+
 def impulse_direction(model, disturbance_point=(-1, 0.5), hip_locked: bool = False):
     """``[0; M^-1 J_p^T (1, 0)]``: the ray of the states a horizontal impulse at
     ``disturbance_point`` leaves behind, ``s`` in N s (the bound's start)."""

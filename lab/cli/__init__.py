@@ -26,6 +26,7 @@ CORE_COMMANDS = (studies, bench)  # balance-lab run, list, max-impulse; balance-
 # warning, so that it cannot take the other subcommands down with it.
 CLI_MODULES: tuple[str, ...] = (
     "lab.cli.bound",  # balance-lab bound
+    "lab.cli.kernel",  # balance-lab kernel
     "lab.cli.human",  # balance-lab compare-human
     "lab.cli.animate",  # balance-lab animate
 )

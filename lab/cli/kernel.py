@@ -1,0 +1,94 @@
+"""``balance-lab kernel``: the recoverable-state kernel along one ray
+(:func:`lab.analysis.kernel.kernel_ray`) from the command line."""
+
+from __future__ import annotations
+
+import math
+
+from lab.analysis.bound import DEFAULT_DEGREE, DEFAULT_HORIZON_S, DEFAULT_INTERVALS
+from lab.analysis.kernel import SLICES, kernel_ray, slice_direction
+from lab.core.models import MODEL_ALIASES, make_model, parse_model
+from lab.core.params import HIP_TORQUE_LIMIT_NM
+
+
+def _cli(args) -> int:
+    model = make_model(*parse_model(args.model))
+    if args.direction is not None:
+        direction = args.direction
+    else:
+        direction = slice_direction(model, args.slice, math.radians(args.angle), tuple(args.foot))
+    limit = None if args.hip_limit <= 0 else args.hip_limit
+    res = kernel_ray(
+        model,
+        direction,
+        foot=tuple(args.foot),
+        friction=args.friction,
+        torque_limit_Nm=limit,
+        hip_locked=args.hip_locked,
+        horizon_s=args.horizon,
+        intervals=args.intervals,
+        degree=args.degree,
+    )
+    print(res.summary())
+    print(f"{res.scale:.6g}")
+    return 0 if res.success else 1
+
+
+def add_cli(subparsers) -> None:
+    """Add ``balance-lab kernel`` to an argparse ``subparsers``."""
+    p = subparsers.add_parser(
+        "kernel",
+        help="the largest recoverable start state along a ray of the state space (IPOPT)",
+        description=(
+            "Solve the kernel along one ray (lab.analysis.kernel): the largest s with the "
+            "start state s * direction recoverable. The last line printed is s."
+        ),
+    )
+    p.add_argument(
+        "--model",
+        default="fig4",
+        metavar="SPEC",
+        help=f"{', '.join(MODEL_ALIASES)} (default fig4), or BUILDER[:k=v,...]",
+    )
+    p.add_argument(
+        "--slice",
+        default="push",
+        choices=SLICES,
+        help="push: (v_ankle, v_hip) [rad/s]; lean: (ankle angle, rate) scaled (default push)",
+    )
+    p.add_argument(
+        "--angle",
+        type=float,
+        default=45.0,
+        metavar="DEG",
+        help="the ray's angle in the slice [degrees] (default 45: the torso-middle push)",
+    )
+    p.add_argument(
+        "--direction",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="X",
+        help="a direction [q; v] in the state space instead of --slice/--angle",
+    )
+    p.add_argument("--friction", type=float, default=None, metavar="MU")
+    p.add_argument(
+        "--foot",
+        type=float,
+        nargs=2,
+        default=(-0.1, 0.1),
+        metavar=("LO", "HI"),
+        help="foot extent [m] about the ankle (default -0.1 0.1)",
+    )
+    p.add_argument(
+        "--hip-limit",
+        type=float,
+        default=HIP_TORQUE_LIMIT_NM,
+        metavar="NM",
+        help=f"hip torque limit [N m] (default {HIP_TORQUE_LIMIT_NM:g}; <= 0: none)",
+    )
+    p.add_argument("--hip-locked", action="store_true", help="weld the hip at zero")
+    p.add_argument("--horizon", type=float, default=DEFAULT_HORIZON_S, metavar="S")
+    p.add_argument("--intervals", type=int, default=DEFAULT_INTERVALS, metavar="N")
+    p.add_argument("--degree", type=int, default=DEFAULT_DEGREE, metavar="P")
+    p.set_defaults(func=_cli)
