@@ -47,3 +47,17 @@ def run_study(study: str | Path | S.Study, **kw) -> pd.DataFrame:
     Keywords as :func:`run_studies`."""
     tables, _ = run_studies([study], **kw)
     return next(iter(tables.values()))
+
+
+def run_atlas(study, *, out: str | Path = "results", write: bool = True, **engine):
+    """Run an atlas study (``"atlas"``, or a TOML file with ``[study] kind = "atlas"``,
+    :mod:`lab.engine.atlas`) and (``write=True``) write ``out/<study>/``
+    (:mod:`lab.reports.atlas`).  Returns ``(table, coverage, stats)``."""
+    from lab.engine import atlas
+    from lab.reports import atlas as atlas_report
+
+    spec = study if isinstance(study, atlas.AtlasSpec) else atlas.load(study)
+    table, cover, stats = atlas.run_atlas(spec, out=out, **engine)
+    if write:
+        atlas_report.write_atlas(spec, table, cover, stats, Path(out) / spec.name)
+    return table, cover, stats

@@ -74,6 +74,35 @@ def _run_python_study(name: str, out: str) -> None:
     print(f"-> {folder}/")
 
 
+def _is_atlas(name: str) -> bool:
+    from lab.engine import atlas
+
+    return atlas.is_atlas(name)
+
+
+def _run_atlas(name: str, args) -> None:
+    """An atlas study (lab.engine.atlas): kernel rays and controllers' reach."""
+    from lab import run
+    from lab.engine import atlas
+
+    spec = atlas.load(name)
+    _, cover, stats = run.run_atlas(
+        spec,
+        out=args.out,
+        jobs=args.jobs,
+        scheduler=args.scheduler,
+        progress=not args.quiet,
+        retry_errors=args.retry_errors,
+    )
+    print(f"\n{spec.name}: {spec.title}")
+    _print_table(cover)
+    print(f"-> {args.out}/{spec.name}/")
+    print(
+        f"{stats.computed} cases computed, {stats.from_store} from the store "
+        f"({stats.store}), {stats.errors} errors; {stats.wall_s:.1f} s wall on {stats.executor}"
+    )
+
+
 def _run(args) -> int:
     from lab import run
     from lab.engine import study as S
@@ -84,6 +113,12 @@ def _run(args) -> int:
     )
     py_names = [n for n in names if n in PY_STUDIES]
     names = [n for n in names if n not in PY_STUDIES]
+    atlas_names = [n for n in names if _is_atlas(n)]
+    names = [n for n in names if n not in atlas_names]
+    for n in atlas_names:
+        _run_atlas(n, args)
+    if atlas_names and not names and not py_names:
+        return 0
     studies, errors = [], []
     for n in names:
         try:

@@ -126,7 +126,7 @@ def _run_trial(desc: dict) -> tuple[dict, bytes | None]:
     traj = simulate(
         _plant(desc["model"], desc.get("plant")),  # the controller keeps the nominal model
         ctrl,
-        from_description(desc["disturbance"]),
+        None if desc["disturbance"] is None else from_description(desc["disturbance"]),
         t_final=sim["t_final_s"],
         dt=sim["dt_s"],
         record_dt=sim["record_dt_s"],
@@ -134,6 +134,7 @@ def _run_trial(desc: dict) -> tuple[dict, bytes | None]:
         sensing=Sensing(**desc.get("sensing", {})),
         actuation=Actuation(**desc.get("actuation", {})),
         stop_on_failure=True,  # the metrics stop at the failure anyway
+        x0=desc.get("x0"),  # a start state (the atlas); absent: upright rest
     )
     period = getattr(ctrl, "period_s", None) if ctrl.kind == "sampled" else None
     metrics = trajectory_metrics(traj, criteria, period)
@@ -166,6 +167,29 @@ def _run_bound(desc: dict) -> tuple[dict, None]:
     }, None
 
 
+def _run_kernel_ray(desc: dict) -> tuple[dict, None]:
+    """The kernel along ``desc["direction"]`` (:func:`lab.analysis.kernel.kernel_ray`)."""
+    from lab.analysis.kernel import kernel_ray
+    from lab.core.failure import FailureCriteria
+
+    f = dict(desc["failure"])
+    f["foot_m"] = tuple(f["foot_m"])
+    res = kernel_ray(
+        _model(desc["model"]),
+        desc["direction"],
+        foot=f["foot_m"],
+        criteria=FailureCriteria(**f),
+        **desc["params"],
+    )
+    return {
+        "kernel_scale": float(res.scale),
+        "kernel_success": bool(res.success),
+        "kernel_status": str(res.status),
+        "kernel_wall_s": float(res.wall_time_s),
+        "max_scaled_violation": float(res.max_scaled_violation),
+    }, None
+
+
 def run_case(desc: dict) -> dict:
     """Run one case from its description (in a worker).  Never raises: an exception
     or a non-finite state becomes ``status = "error"`` with the error text."""
@@ -179,6 +203,8 @@ def run_case(desc: dict) -> dict:
                 result, blob = _run_trial(desc)
             elif desc["kind"] == "bound":
                 result, blob = _run_bound(desc)
+            elif desc["kind"] == "kernel_ray":
+                result, blob = _run_kernel_ray(desc)
             else:
                 raise ValueError(f"case kind {desc['kind']!r} is unknown")
         rec.update(status="ok", result=result, trajectory=blob, error=None)
