@@ -11,8 +11,34 @@ from lab.core.models import MODEL_ALIASES, make_model, parse_model
 from lab.core.params import HIP_TORQUE_LIMIT_NM
 
 
+def bench_neighbours(model, slice_name: str, rays: int, count: int, **kw) -> list[str]:
+    """Time ``count`` neighbouring rays of ``rays`` over the circle, each warm-started
+    from the previous ray's solution (the first one cold); nothing asserted, printed."""
+    import time
+
+    lines = [f"kernel rays, {slice_name} slice, {rays} rays over the circle, {kw}"]
+    prev = None
+    for i in range(count):
+        angle = 2 * math.pi * i / rays
+        t0 = time.perf_counter()
+        res = kernel_ray(model, slice_direction(model, slice_name, angle), warm_start=prev, **kw)
+        wall = time.perf_counter() - t0
+        start = "cold" if prev is None else "warm from its neighbour"
+        lines.append(
+            f"  ray {i:2d} at {math.degrees(angle):5.1f} deg: s = {res.scale:.4f}, "
+            f"{wall:5.2f} s wall ({start}), {res.iterations} iterations, {res.status}"
+        )
+        prev = res
+    return lines
+
+
 def _cli(args) -> int:
     model = make_model(*parse_model(args.model))
+    if args.bench:
+        kw = dict(intervals=args.intervals, hip_locked=args.hip_locked, foot=tuple(args.foot))
+        for line in bench_neighbours(model, args.slice, 36, args.bench, **kw):
+            print(line, flush=True)
+        return 0
     if args.direction is not None:
         direction = args.direction
     else:
@@ -91,4 +117,11 @@ def add_cli(subparsers) -> None:
     p.add_argument("--horizon", type=float, default=DEFAULT_HORIZON_S, metavar="S")
     p.add_argument("--intervals", type=int, default=DEFAULT_INTERVALS, metavar="N")
     p.add_argument("--degree", type=int, default=DEFAULT_DEGREE, metavar="P")
+    p.add_argument(
+        "--bench",
+        type=int,
+        default=0,
+        metavar="K",
+        help="benchmark: time K neighbouring rays of 36 in --slice, each warm-started",
+    )
     p.set_defaults(func=_cli)
