@@ -111,6 +111,19 @@ def test_hip_locked_program_matches_the_braking_construction(fig4, locked, deg):
     assert res.scale <= ref * 1.001
 
 
+@pytest.mark.slow
+def test_hip_locked_program_matches_the_construction_on_every_lean_ray(fig4, locked):
+    """All 36 rays of the atlas's lean slice, each warm-started from its neighbour."""
+    prev, worst = None, 0.0
+    for k in range(36):
+        d = slice_direction(fig4, "lean", 2 * math.pi * k / 36)
+        res = kernel_ray(fig4, d, hip_locked=True, intervals=60, warm_start=prev)
+        assert res.success, (k, res.status)
+        worst = max(worst, abs(res.scale / locked.ray_scale(d[0], d[2]) - 1.0))
+        prev = res
+    assert worst < 0.01  # 1 %: the issue's tolerance
+
+
 def test_the_braking_construction_gives_back_the_exact_impulse_bound(fig4, locked):
     """On the impulse ray (angle 0, rate h_p P / I) the band's boundary is the exact
     nonlinear rigid-pendulum bound of lab.analysis.references (a closed form)."""

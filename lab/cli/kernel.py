@@ -20,13 +20,14 @@ def bench_neighbours(model, slice_name: str, rays: int, count: int, **kw) -> lis
     prev = None
     for i in range(count):
         angle = 2 * math.pi * i / rays
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = kernel_ray(model, slice_direction(model, slice_name, angle), warm_start=prev, **kw)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         start = "cold" if prev is None else "warm from its neighbour"
         lines.append(
             f"  ray {i:2d} at {math.degrees(angle):5.1f} deg: s = {res.scale:.4f}, "
-            f"{wall:5.2f} s wall ({start}), {res.iterations} iterations, {res.status}"
+            f"{wall:5.2f} s wall, {cpu:5.2f} s CPU ({start}), {res.iterations} iterations, "
+            f"{res.status}"
         )
         prev = res
     return lines
