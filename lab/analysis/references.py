@@ -192,16 +192,15 @@ class HipLockedKernel:
         q, u, qs = self._grid[0 if edge == "front" else 1]
         return q, np.sign(qs - q) * np.sqrt(2.0 * u)
 
-    def margin(self, q, v) -> float:
+    def margin(self, q, v):
         """> 0 inside the kernel, < 0 outside: the smallest of the rate margins to the two
-        boundaries [rad/s] and the joint-range margin [rad]."""
+        boundaries [rad/s] and the joint-range margin [rad] (arrays elementwise)."""
         qf, vf = self.boundary("front")
         qb, vb = self.boundary("back")
-        return min(
-            float(np.interp(q, qf, vf)) - v,
-            v - float(np.interp(q, qb, vb)),
-            self.max_q_rad - abs(q),
-        )
+        q, v = np.asarray(q, dtype=float), np.asarray(v, dtype=float)
+        out = np.minimum(np.interp(q, qf, vf) - v, v - np.interp(q, qb, vb))
+        out = np.minimum(out, self.max_q_rad - np.abs(q))
+        return float(out) if out.ndim == 0 else out
 
     def ray_scale(self, q_dir: float, v_dir: float, s_max: float = 1e3) -> float:
         """The largest ``s`` with ``(s q_dir, s v_dir)`` inside: the first sign change of
@@ -213,7 +212,7 @@ class HipLockedKernel:
         f = lambda s: self.margin(s * q_dir, s * v_dir)  # noqa: E731
         s_edge = min(s_max, self.max_q_rad / abs(q_dir) if q_dir else s_max)
         grid = np.linspace(0.0, s_edge, 2001)[1:]
-        vals = np.array([f(s) for s in grid])
+        vals = self.margin(grid * q_dir, grid * v_dir)
         out = np.nonzero(vals <= 0)[0]
         if len(out) == 0:
             return float(s_edge)

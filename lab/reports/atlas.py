@@ -142,14 +142,17 @@ def write_atlas(spec, table, cover, stats, folder: Path) -> Path:
         "wall_s": stats.wall_s,
     }
     (folder / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str) + "\n")
+    dense = np.linspace(0.0, 2 * math.pi, 721)
     for sl in spec.slices:
-        plot_slice(full[full["slice"] == sl], sl, folder / f"atlas-{sl}.png")
+        curves = references(model, sl, spec.foot, dense)
+        plot_slice(full[full["slice"] == sl], sl, folder / f"atlas-{sl}.png", (dense, curves))
     plot_coverage(cover, folder / "coverage.png")
     return folder
 
 
-def plot_slice(part: pd.DataFrame, slice_name: str, path: Path) -> None:
-    """Every region of one slice as a closed polar curve in its scaled coordinates."""
+def plot_slice(part: pd.DataFrame, slice_name: str, path: Path, dense=None) -> None:
+    """Every region of one slice as a closed polar curve in its scaled coordinates; the
+    references from ``dense = (angles, {name: s})`` where given (smooth curves)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -158,12 +161,18 @@ def plot_slice(part: pd.DataFrame, slice_name: str, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6.4, 6.0))
     kern = part[part["controller"] == "kernel"]
     lim = 1.15 * float(np.nanmax(kern["scale"])) if len(kern) else 1.0
-    for name, g in part.groupby("controller", sort=False):
-        g = g.sort_values("angle_rad")
+    order = ["kernel", "hip-locked kernel", "LIP capture region"]
+    names = order + [n for n in dict.fromkeys(part["controller"]) if n not in order]
+    for name in names:
+        g = part[part["controller"] == name].sort_values("angle_rad")
         th, s = g["angle_rad"].to_numpy(), g["scale"].to_numpy(dtype=float)
+        if dense is not None and name in dense[1] and slice_name == "lean":
+            th, s = dense[0], np.asarray(dense[1][name], dtype=float)
+        if not len(th):
+            continue
         s = np.minimum(s, 3 * lim)  # an unbounded strip (the LIP) is cut off-plot
         x, y = s * np.cos(th), s * np.sin(th)
-        if len(x) and name != "hip-locked kernel":
+        if len(x) and not (name == "hip-locked kernel" and slice_name == "push"):
             x, y = np.append(x, x[0]), np.append(y, y[0])
         style = dict(STYLES.get(name, dict(color="0.3", lw=1.0, ls=":")))
         if name == "hip-locked kernel" and slice_name == "push":
