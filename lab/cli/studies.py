@@ -28,6 +28,10 @@ def _list(args) -> int:
         print(f"  {n:<{width}}  {st.kind:<6}  {st.title}{flag}")
     for n in sorted(PY_STUDIES):
         print(f"  {n:<{width}}  python  {PY_STUDIES[n]}")
+    from lab.engine import atlas
+
+    for n in atlas.available():
+        print(f"  {n:<{width}}  atlas   {atlas.load(n).title}")
     print("controllers:")
     for name in controllers.available():
         params = ", ".join(f"{k}={v!r}" for k, v in controllers.parameters(name).items())
