@@ -74,7 +74,8 @@ def test_the_torso_middle_push_ray_of_the_push_slice_is_the_bound(fig4, bound30)
 def test_the_torso_middle_push_ray_equals_paper_fig6s_bound_on_the_default_grid(fig4):
     bound = recoverability_bound(fig4)  # paper-fig6's bound: the default program
     d = slice_direction(fig4, "push", math.pi / 4)
-    ray = kernel_ray(fig4, d, warm_start="copr", warm_start_scale=15.0 * d[2] / 0.0122449)
+    scale = 15.0 * impulse_direction(fig4)[2] / d[2]  # the bound's 15 N s guess, on this ray
+    ray = kernel_ray(fig4, d, warm_start="copr", warm_start_scale=scale)
     impulse = ray.scale * d[2] / impulse_direction(fig4)[2]
     assert impulse == pytest.approx(bound.impulse_Ns, rel=0.005)  # 0.5 %: the issue's
 
