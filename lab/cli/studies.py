@@ -43,6 +43,10 @@ def _list(args) -> int:
         print(f"  {n:<{width}}  {st.kind:<6}  {st.title}{flag}")
     for n in P.available():
         print(f"  {n:<{width}}  python  {P.load(n).title}  ({P.PY_STUDIES[n]})")
+    from lab.engine import atlas
+
+    for n in atlas.available():
+        print(f"  {n:<{width}}  atlas   {atlas.load(n).title}")
     print("controllers:")
     for name in controllers.available():
         params = ", ".join(f"{k}={v!r}" for k, v in controllers.parameters(name).items())
@@ -67,6 +71,35 @@ def _cli_plugins(args) -> tuple[str, ...]:
     return tuple(controllers.load_plugins(args.plugin or ()))
 
 
+def _is_atlas(name: str) -> bool:
+    from lab.engine import atlas
+
+    return atlas.is_atlas(name)
+
+
+def _run_atlas(name: str, args) -> None:
+    """An atlas study (lab.engine.atlas): kernel rays and controllers' reach."""
+    from lab import run
+    from lab.engine import atlas
+
+    spec = atlas.load(name)
+    _, cover, stats = run.run_atlas(
+        spec,
+        out=args.out,
+        jobs=args.jobs,
+        scheduler=args.scheduler,
+        progress=not args.quiet,
+        retry_errors=args.retry_errors,
+    )
+    print(f"\n{spec.name}: {spec.title}")
+    _print_table(cover)
+    print(f"-> {args.out}/{spec.name}/")
+    print(
+        f"{stats.computed} cases computed, {stats.from_store} from the store "
+        f"({stats.store}), {stats.errors} errors; {stats.wall_s:.1f} s wall on {stats.executor}"
+    )
+
+
 def _run(args) -> int:
     import dataclasses
 
@@ -78,6 +111,12 @@ def _run(args) -> int:
     plugins = _cli_plugins(args)
 
     names = args.studies or [n for n in S.available() if n.startswith("paper-")] + P.available()
+    atlas_names = [n for n in names if _is_atlas(n)]
+    names = [n for n in names if n not in atlas_names]
+    for n in atlas_names:
+        _run_atlas(n, args)
+    if atlas_names and not names:
+        return 0
     studies, errors = [], []
     for n in names:
         try:
