@@ -112,6 +112,11 @@ class KernelResult(OptimalMotion):
 SLICES = ("push", "lean")
 
 
+def ray_angles(rays: int) -> np.ndarray:
+    """``rays`` evenly spaced angles [rad] over the full circle, from 0."""
+    return 2.0 * math.pi * np.arange(rays) / rays
+
+
 def slice_basis(model, slice_name: str, foot=(-0.1, 0.1)) -> np.ndarray:
     """(2 nq, 2): the state ``[q; v]`` per unit of the slice's scaled coordinates (a, b).
 

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from lab.core.models import make_model
 from lab.core.paper import ROOT
 from lab.engine import study as S
 from lab.engine.cases import code_fingerprint
@@ -164,14 +165,7 @@ def load(name_or_path) -> AtlasSpec:
     )
 
 
-def ray_angles(rays: int) -> np.ndarray:
-    """``rays`` evenly spaced angles [rad] over the full circle, from 0."""
-    return 2.0 * math.pi * np.arange(rays) / rays
-
-
 def _model(spec: AtlasSpec):
-    from lab.core.models import make_model
-
     return make_model(spec.model["builder"], spec.model["params"])
 
 
@@ -245,7 +239,7 @@ def run_atlas(
     import contextlib
     import time
 
-    from lab.analysis.kernel import slice_direction
+    from lab.analysis.kernel import ray_angles, slice_direction
     from lab.engine.runner import RunStats, _Driver
 
     if not isinstance(spec, AtlasSpec):

@@ -97,11 +97,12 @@ def summary_text(full: pd.DataFrame, cover: pd.DataFrame) -> str:
 
 def write_atlas(spec, table, cover, stats, folder: Path) -> Path:
     """Write the atlas study's folder."""
-    from lab.engine.atlas import _model, ray_angles
+    from lab.analysis.kernel import ray_angles
+    from lab.core.models import make_model
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    model = _model(spec)
+    model = make_model(spec.model["builder"], spec.model["params"])
     refs = {}
     for sl in spec.slices:
         refs[sl] = references(model, sl, spec.foot, ray_angles(spec.rays))
