@@ -457,3 +457,18 @@ def test_without_dask_the_scheduler_option_says_what_to_install(monkeypatch):
     with pytest.raises(ValueError, match=r"balance-lab\[distributed\]"):
         with executors.make_executor(scheduler="tcp://127.0.0.1:1"):
             pass
+
+
+def test_the_code_fingerprint_skips_the_reports_and_the_cli(tmp_path, monkeypatch):
+    """Editing a plot invalidates no stored case; editing the physics does."""
+    from lab.core.paper import ROOT
+
+    for part in ("reports", "cli", "core"):
+        probe = ROOT / "lab" / part / "_fingerprint_probe.py"
+        before = cases.code_fingerprint()
+        try:
+            probe.write_text("X = 1\n")
+            after = cases.code_fingerprint()
+        finally:
+            probe.unlink()
+        assert (after == before) == (part in ("reports", "cli")), part
