@@ -277,3 +277,67 @@ def test_animation_output_needs_a_grid_study():
     with pytest.raises(ValueError, match="'animation' needs a grid study"):
         S.from_dict(data, file="a.toml")
     assert "animation" in S.load("paper-fig9").output.plots
+
+
+# --- every mistake at once -----------------------------------------------------------
+
+
+def test_every_mistake_is_listed_at_once_one_line_each(tmp_path):
+    # Five independent mistakes in five sections: one message, one line per mistake,
+    # each line naming the file and its key, so the file is fixed in one pass.
+    text = """
+colour = "red"
+[simulation]
+dt_s = -1e-4
+[failure]
+rest_angle_rad = "small"
+[disturbance]
+at_frac = 2.0
+impulse_Ns = [5.0]
+[output]
+plots = ["pie"]
+[[controller]]
+name = "lqr"
+"""
+    with pytest.raises(ValueError) as err:
+        load_text(tmp_path, text)
+    lines = str(err.value).splitlines()
+    keys = ["colour", "dt_s", "rest_angle_rad", "at_frac", "plots"]
+    assert len(lines) == 1 + len(keys)  # a header, then one line per mistake
+    assert "5 mistakes" in lines[0]
+    for key in keys:
+        (line,) = [line for line in lines[1:] if key in line]  # exactly one line each
+        assert "s.toml" in line
+
+
+def test_a_single_mistake_is_one_line(tmp_path):
+    with pytest.raises(ValueError) as err:
+        load_text(tmp_path, "[simulation]\ndt_s = 'fine'\n" + MINIMAL)
+    assert len(str(err.value).splitlines()) == 1
+    assert "dt_s" in str(err.value) and "s.toml" in str(err.value)
+
+
+def test_two_bad_controllers_are_both_reported(tmp_path):
+    st = load_text(
+        tmp_path,
+        MINIMAL
+        + "params = { gain = 1.0 }\n"
+        + "[[controller]]\nname = 'copr'\nparams = { cm_reading = 'x' }\n",
+    )
+    with pytest.raises(ValueError) as err:
+        S.check_runnable(st)
+    lines = str(err.value).splitlines()
+    assert len(lines) == 3 and "gain" in lines[1] and "cm_reading" in lines[2]
+
+
+def test_a_mistake_in_a_controller_entry_does_not_hide_the_next(tmp_path):
+    text = MINIMAL + "gains = 3\n[[controller]]\nname = 'copr'\nsweep = { k_CoP = [] }\n"
+    with pytest.raises(ValueError) as err:
+        load_text(tmp_path, text)
+    assert "gains" in str(err.value) and "sweep.k_CoP" in str(err.value)
+
+
+def test_a_grid_too_long_is_refused_not_expanded(tmp_path):
+    text = MINIMAL.replace("[5.0]", "{ start = 0.0, stop = 1e6, step = 1e-3 }")
+    with pytest.raises(ValueError, match=r"s\.toml.*impulse_Ns.*at most"):
+        load_text(tmp_path, text)

@@ -231,17 +231,70 @@ class Study:
 # --- validation helpers ------------------------------------------------------------
 
 
-class _Table:
-    """Reads one TOML table, remembering which keys were used, for error messages."""
+class _Errors:
+    """Every mistake of one study file, collected so that one ``ValueError`` lists
+    them all (one line each, each naming the file and the key)."""
 
-    def __init__(self, data: Any, where: str, file: str):
+    def __init__(self, file: str):
+        self.file = file
+        self.lines: list[str] = []
+        self.failed: set[str] = set()  # sections with at least one mistake
+
+    def add(self, message: str) -> None:
+        line = " ".join(str(message).split())  # one line, whatever the message held
+        if not line.startswith(self.file):
+            line = f"{self.file}: {line}"
+        if line not in self.lines:
+            self.lines.append(line)
+
+    def section(self, name: str, fn, *args, fallback=None):
+        """``fn(*args)``, or ``fallback`` when it stops at a mistake; either way, every
+        mistake it found is kept and the section is marked as failed."""
+        n = len(self.lines)
+        try:
+            value = fn(*args)
+        except ValueError as err:
+            self.add(str(err))
+            value = fallback
+        if len(self.lines) > n:
+            self.failed.add(name)
+        return value
+
+    def ok(self, *names: str) -> bool:
+        return not self.failed & set(names)
+
+    def raise_if_any(self) -> None:
+        if len(self.lines) == 1:
+            raise ValueError(self.lines[0])
+        if self.lines:
+            raise ValueError(
+                f"{self.file}: {len(self.lines)} mistakes, one per line:\n" + "\n".join(self.lines)
+            )
+
+
+class _Table:
+    """Reads one TOML table, remembering which keys were used, for error messages.
+
+    A bad value is recorded in ``errors`` (when given) and the default is used, so
+    that the rest of the file is still checked; without ``errors`` it is raised."""
+
+    def __init__(self, data: Any, where: str, file: str, errors: _Errors | None = None):
         if not isinstance(data, dict):
-            raise ValueError(f"{file}: {where} must be a table, got {data!r}")
+            raise ValueError(
+                f"{file}: {where.strip() or 'the study'} must be a table, got {data!r}"
+            )
         self.data, self.where, self.file = data, where, file
+        self.errors = errors
         self.used: set[str] = set()
 
     def err(self, key: str, msg: str) -> ValueError:
         return ValueError(f"{self.file}: {self.where}{key} {msg}")
+
+    def bad(self, key: str, msg: str) -> None:
+        """Record a mistake at ``key`` (raise it when no error list is kept)."""
+        if self.errors is None:
+            raise self.err(key, msg)
+        self.errors.add(str(self.err(key, msg)))
 
     def _key(self, key):
         return f"{self.where}{key}"
@@ -252,7 +305,8 @@ class _Table:
             return default
         v = self.data[key]
         if kind is not None and not _is(v, kind):
-            raise self.err(key, f"= {v!r} is not allowed: it must be {_kind_name(kind)}")
+            self.bad(key, f"= {v!r} is not allowed: it must be {_kind_name(kind)}")
+            return default
         return v
 
     def number(self, key, default, *, positive=False, nonneg=False, integer=False):
@@ -261,28 +315,38 @@ class _Table:
             return None
         v = int(v) if integer else float(v)
         if not math.isfinite(v):
-            raise self.err(key, f"= {v!r} is not allowed: it must be finite")
-        if positive and not v > 0:
-            raise self.err(key, f"= {v!r} is not allowed: it must be > 0")
-        if nonneg and not v >= 0:
-            raise self.err(key, f"= {v!r} is not allowed: it must be >= 0")
-        return v
+            self.bad(key, f"= {v!r} is not allowed: it must be finite")
+        elif positive and not v > 0:
+            self.bad(key, f"= {v!r} is not allowed: it must be > 0")
+        elif nonneg and not v >= 0:
+            self.bad(key, f"= {v!r} is not allowed: it must be >= 0")
+        else:
+            return v
+        return default
 
     def choice(self, key, default, choices):
         v = self.get(key, default, str)
         if v not in choices:
-            raise self.err(key, f"= {v!r} is not allowed: choose one of {', '.join(choices)}")
+            self.bad(key, f"= {v!r} is not allowed: choose one of {', '.join(choices)}")
+            return default
         return v
 
     def finish(self) -> None:
         unknown = [k for k in self.data if k not in self.used]
         if unknown:
             allowed = ", ".join(sorted(self.used))
-            raise ValueError(
+            message = (
                 f"{self.file}: unknown key {self._key(unknown[0])}"
                 + (f" (and {', '.join(unknown[1:])})" if unknown[1:] else "")
-                + f"; allowed in {self.where.rstrip('.') or 'the top level'}: {allowed}"
+                + f"; allowed in {self.where.rstrip('.').strip() or 'the top level'}: {allowed}"
             )
+            if self.errors is None:
+                raise ValueError(message)
+            self.errors.add(message)
+
+    def table(self, key: str, where: str) -> _Table:
+        """The sub-table ``key`` (``{}`` when absent) as a ``_Table`` sharing the errors."""
+        return _Table(self.get(key, {}), where, self.file, self.errors)
 
 
 def _is(v, kind) -> bool:
@@ -294,9 +358,19 @@ def _is(v, kind) -> bool:
 
 
 def _kind_name(kind) -> str:
-    return {float: "a number", int: "an integer", str: "a string", bool: "true or false"}.get(
-        kind, getattr(kind, "__name__", str(kind))
-    )
+    return {
+        float: "a number",
+        int: "an integer",
+        str: "a string",
+        bool: "true or false",
+        list: "a list",
+        dict: "a table",
+    }.get(kind, getattr(kind, "__name__", str(kind)))
+
+
+# A grid longer than this is a mistake (a step too small), not a study: each point
+# is a simulated trial per controller, and 100,000 of them is about a day of work.
+MAX_GRID_POINTS = 100_000
 
 
 def magnitudes(t: _Table, key: str) -> tuple[float, ...]:
@@ -316,9 +390,13 @@ def magnitudes(t: _Table, key: str) -> tuple[float, ...]:
                 key,
                 f"= {v!r} is not allowed: (stop - start) must be a whole number >= 0 of steps",
             )
+        if n + 1 > MAX_GRID_POINTS:
+            raise t.err(key, f"= {v!r} is not allowed: {n + 1} points, at most {MAX_GRID_POINTS}")
         return tuple(round(start + i * step, 12) for i in range(n + 1))
     if not isinstance(v, list) or not all(_is(x, float) for x in v):
         raise t.err(key, f"= {v!r} is not allowed: give a list of numbers or {{start, stop, step}}")
+    if len(v) > MAX_GRID_POINTS:
+        raise t.err(key, f"has {len(v)} values, which is not allowed: at most {MAX_GRID_POINTS}")
     out = tuple(float(x) for x in v)
     if not all(math.isfinite(x) for x in out):
         raise t.err(key, f"= {v!r} is not allowed: every value must be finite")
@@ -328,13 +406,9 @@ def magnitudes(t: _Table, key: str) -> tuple[float, ...]:
 def _params(t: _Table, key: str) -> Params:
     v = t.get(key, {})
     if not isinstance(v, dict):
-        raise t.err(key, f"= {v!r} is not allowed: it must be a table of parameters")
+        t.bad(key, f"= {v!r} is not allowed: it must be a table of parameters")
+        return ()
     return _freeze(v)
-
-
-# --- paper data --------------------------------------------------------------------
-
-
 
 
 # --- loading -----------------------------------------------------------------------
@@ -363,161 +437,43 @@ def available() -> list[str]:
 def load(name_or_path: str | Path) -> Study:
     """Load and validate a study file."""
     path = study_path(name_or_path)
-    with open(path, "rb") as f:
-        try:
+    try:
+        with open(path, "rb") as f:
             data = tomllib.load(f)
-        except tomllib.TOMLDecodeError as err:
-            raise ValueError(f"{path}: not valid TOML: {err}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not valid TOML: {err}") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: cannot be read: {err}") from None
     return from_dict(data, file=str(path), default_name=path.stem)
 
 
 def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> Study:
-    """Validate a study given as a dict (the parsed TOML)."""
-    top = _Table(data, "", file)
-    paper = paper_data()
+    """Validate a study given as a dict (the parsed TOML).
 
-    s = _Table(top.get("study", {}), "[study] ", file)
-    name = s.get("name", default_name, str)
-    title = s.get("title", name, str)
-    description = s.get("description", "", str)
-    s.finish()
-
-    m = _Table(top.get("model", {}), "[model] ", file)
-    model = ModelSpec(m.choice("builder", "double_pendulum", MODEL_BUILDERS), _params(m, "params"))
-    m.finish()
-    _check_model(model, file)
-
-    sim_t = _Table(top.get("simulation", {}), "[simulation] ", file)
-    sim = SimulationSpec(
-        t_final_s=sim_t.number("t_final_s", STANDARD_T_FINAL_S, positive=True),
-        dt_s=sim_t.number("dt_s", 1e-4, positive=True),
-        record_dt_s=sim_t.number("record_dt_s", 1e-3, positive=True),
-        note=sim_t.get("note", "", str),
+    Every section is checked even after a mistake in another; the ``ValueError`` lists
+    every mistake found, one line each.  A check across sections (e.g. ``[search]``
+    with ``[disturbance]``) runs only when the sections it reads had no mistakes, so
+    that a mistake is not reported twice.  A new section is one function and one line
+    here."""
+    errors = _Errors(file)
+    top = _Table(data, "", file, errors)
+    sec = errors.section
+    name, title, description = sec(
+        "study", _study_header, top, default_name, fallback=(default_name, default_name, "")
     )
-    sim_t.finish()
-    n_steps = round(sim.t_final_s / sim.dt_s)
-    if abs(n_steps * sim.dt_s - sim.t_final_s) > 1e-9 * max(1.0, sim.t_final_s):
-        raise ValueError(
-            f"{file}: [simulation] t_final_s = {sim.t_final_s!r} is not allowed with "
-            f"dt_s = {sim.dt_s!r}: it must be a whole number of steps"
-        )
-    if sim.t_final_s != STANDARD_T_FINAL_S and not sim.note.strip():
-        raise ValueError(
-            f"{file}: [simulation] t_final_s = {sim.t_final_s!r} differs from the lab's "
-            f"{STANDARD_T_FINAL_S} s, which changes what counts as a failure (the trial "
-            "must be back at rest by t_final): say why in [simulation] note"
-        )
-
-    failure = _failure(top.get("failure", {}), file)
-
-    d = _Table(top.get("disturbance", {}), "[disturbance] ", file)
-    kind = d.choice("kind", "impulse", DISTURBANCE_KINDS)
-    link = d.get("link", -1, int)
-    at = d.number("at_frac", 0.5)
-    if not 0.0 <= at <= 1.0:
-        raise d.err("at_frac", f"= {at!r} is not allowed: it must lie in [0, 1]")
-    t_s = d.number("t_s", 0.0, nonneg=True)
-    points = []
-    for pt in d.get("points", [], list):
-        if (
-            not (isinstance(pt, list) and len(pt) == 2 and _is(pt[0], int) and _is(pt[1], float))
-            or not 0.0 <= pt[1] <= 1.0
-        ):
-            raise d.err("points", f"= {pt!r} is not allowed: each point is [link, at_frac]")
-        points.append((int(pt[0]), float(pt[1])))
-    directions = d.get("directions", [1.0], list)
-    if not directions or any(x not in (1, -1) for x in directions):
-        raise d.err("directions", f"= {directions!r} is not allowed: a list of 1 and -1")
-    dist = DisturbanceSpec(
-        kind=kind,
-        link=link,
-        at_frac=at,
-        t_s=t_s,
-        impulse_Ns=magnitudes(d, "impulse_Ns") if kind == "impulse" else (),
-        force_N=magnitudes(d, "force_N") if kind == "push" else (),
-        duration_s=magnitudes(d, "duration_s") if kind == "push" else (),
-        points=tuple(points),
-        directions=tuple(float(x) for x in directions),
-    )
-    if any(x <= 0 for x in dist.duration_s):
-        raise d.err("duration_s", f"= {list(dist.duration_s)!r} is not allowed: each must be > 0")
-    d.finish()
-
-    search = None
-    if "search" in data:
-        q = _Table(data["search"], "[search] ", file)
-        search = SearchSpec(
-            low_Ns=q.number("low_Ns", 0.0, nonneg=True),
-            high_Ns=q.number("high_Ns", 30.0, positive=True),
-            resolution_Ns=q.number("resolution_Ns", 0.1, positive=True),
-            probes=q.number("probes", 7, integer=True),
-        )
-        top.used.add("search")
-        q.finish()
-        _check_search(search, file)
-        if kind != "impulse":
-            raise ValueError(
-                f"{file}: [search] needs [disturbance] kind = 'impulse' (it searches the "
-                "impulse magnitude); use a force x duration grid for pushes"
-            )
-        if dist.impulse_Ns:
-            raise ValueError(
-                f"{file}: [disturbance] impulse_Ns is not allowed with [search]: the search "
-                "chooses the magnitudes"
-            )
-    elif kind == "impulse" and not dist.impulse_Ns:
-        raise ValueError(
-            f"{file}: [disturbance] impulse_Ns is missing: give the magnitudes, or add [search]"
-        )
-    elif kind == "push" and not (dist.force_N and dist.duration_s):
-        raise ValueError(f"{file}: [disturbance] a push needs force_N and duration_s")
-
-    b = _Table(top.get("bound", {}), "[bound] ", file)
-    bound = BoundSpec(enabled=b.get("enabled", False, bool), params=_params(b, "params"))
-    b.finish()
-
-    o = _Table(top.get("output", {}), "[output] ", file)
-    plots = o.get("plots", [], list)
-    for p in plots:
-        if p not in PLOT_KINDS:
-            raise o.err("plots", f"= {plots!r} is not allowed: each of {', '.join(PLOT_KINDS)}")
-    output = OutputSpec(
-        trajectories=o.get("trajectories", False, bool),
-        trajectory_dt_s=o.number("trajectory_dt_s", 0.01, positive=True),
-        latex=o.get("latex", False, bool),
-        plots=tuple(plots),
-    )
-    o.finish()
-    if "bars" in output.plots and search is None:
-        raise o.err("plots", "'bars' (the Fig. 6 look-alike) needs a [search] study")
-    if "animation" in output.plots and search is not None:
-        raise o.err("plots", "'animation' needs a grid study (fixed pushes, no [search])")
-    for p in ("response", "compare"):
-        if p in output.plots and not output.trajectories:
-            raise o.err("plots", f"{p!r} needs [output] trajectories = true")
-
-    ctrl_list = top.get("controller", [])
-    if not isinstance(ctrl_list, list) or not ctrl_list:
-        raise ValueError(f"{file}: [[controller]] is missing: a study needs at least one")
-    controllers = tuple(
-        c
-        for i, entry in enumerate(ctrl_list)
-        for c in _controllers(entry, i, file, paper, _is_fig4(model))
-    )
-    seen = set()
-    for c in controllers:
-        if (c.name, c.variant) in seen:
-            raise ValueError(
-                f"{file}: [[controller]] {c.name!r} variant {c.variant!r} appears twice; "
-                "give each entry a distinct variant"
-            )
-        seen.add((c.name, c.variant))
-    imperfections = _imperfections(top, model, file)
-    if search is not None and (dist.points or dist.directions != (1.0,)):
-        raise ValueError(
-            f"{file}: [disturbance] points and directions need a grid study (no [search])"
-        )
+    model = sec("model", _model, top, fallback=ModelSpec())
+    sim = sec("simulation", _simulation, top, fallback=SimulationSpec())
+    failure = sec("failure", _failure, top, fallback=_freeze(FailureCriteria().as_dict()))
+    dist = sec("disturbance", _disturbance, top, fallback=DisturbanceSpec())
+    search = sec("search", _search, top)
+    if errors.ok("disturbance", "search"):
+        sec("disturbance", _check_search_and_disturbance, search, dist, file)
+    bound = sec("bound", _bound, top, fallback=BoundSpec())
+    output = sec("output", _output, top, fallback=OutputSpec())
+    controllers = sec("controller", _controller_list, top, model, fallback=())
+    imperfections = sec("imperfection", _imperfections, top, model, file, fallback=())
     top.finish()
+    errors.raise_if_any()
     return Study(
         name=name,
         title=title,
@@ -533,6 +489,199 @@ def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> 
         output=output,
         imperfections=imperfections,
     )
+
+
+def _study_header(top: _Table, default_name: str) -> tuple[str, str, str]:
+    """``[study]``: name, title, description."""
+    s = top.table("study", "[study] ")
+    name = s.get("name", default_name, str)
+    title = s.get("title", name, str)
+    description = s.get("description", "", str)
+    s.finish()
+    return name, title, description
+
+
+def _model(top: _Table) -> ModelSpec:
+    """``[model]``: the builder and its parameters, checked by building the parameters."""
+    m = top.table("model", "[model] ")
+    model = ModelSpec(m.choice("builder", "double_pendulum", MODEL_BUILDERS), _params(m, "params"))
+    m.finish()
+    _check_model(model, top.file)
+    return model
+
+
+def _simulation(top: _Table) -> SimulationSpec:
+    """``[simulation]``: the trial length (a whole number of steps; another than the
+    lab's standard needs a note), the step and the recording step."""
+    file = top.file
+    t = top.table("simulation", "[simulation] ")
+    sim = SimulationSpec(
+        t_final_s=t.number("t_final_s", STANDARD_T_FINAL_S, positive=True),
+        dt_s=t.number("dt_s", 1e-4, positive=True),
+        record_dt_s=t.number("record_dt_s", 1e-3, positive=True),
+        note=t.get("note", "", str),
+    )
+    t.finish()
+    n_steps = round(sim.t_final_s / sim.dt_s)
+    if abs(n_steps * sim.dt_s - sim.t_final_s) > 1e-9 * max(1.0, sim.t_final_s):
+        t.bad(
+            "t_final_s",
+            f"= {sim.t_final_s!r} is not allowed with dt_s = {sim.dt_s!r}: it must be a "
+            "whole number of steps",
+        )
+    if sim.t_final_s != STANDARD_T_FINAL_S and not sim.note.strip():
+        raise ValueError(
+            f"{file}: [simulation] t_final_s = {sim.t_final_s!r} differs from the lab's "
+            f"{STANDARD_T_FINAL_S} s, which changes what counts as a failure (the trial "
+            "must be back at rest by t_final): say why in [simulation] note"
+        )
+    return sim
+
+
+def _disturbance(top: _Table) -> DisturbanceSpec:
+    """``[disturbance]``: kind, where it acts, and the magnitudes."""
+    d = top.table("disturbance", "[disturbance] ")
+    kind = d.choice("kind", "impulse", DISTURBANCE_KINDS)
+    link = d.get("link", -1, int)
+    at = d.number("at_frac", 0.5)
+    if not 0.0 <= at <= 1.0:
+        d.bad("at_frac", f"= {at!r} is not allowed: it must lie in [0, 1]")
+    t_s = d.number("t_s", 0.0, nonneg=True)
+    points = []
+    for pt in d.get("points", [], list):
+        if (
+            not (isinstance(pt, list) and len(pt) == 2 and _is(pt[0], int) and _is(pt[1], float))
+            or not 0.0 <= pt[1] <= 1.0
+        ):
+            d.bad("points", f"= {pt!r} is not allowed: each point is [link, at_frac]")
+            continue
+        points.append((int(pt[0]), float(pt[1])))
+    directions = d.get("directions", [1.0], list)
+    if not directions or any(not _is(x, float) or x not in (1, -1) for x in directions):
+        d.bad("directions", f"= {directions!r} is not allowed: a list of 1 and -1")
+        directions = [1.0]
+
+    def grid(key):
+        try:
+            return magnitudes(d, key)
+        except ValueError as err:
+            d.errors.add(str(err))
+            return ()
+
+    dist = DisturbanceSpec(
+        kind=kind,
+        link=link,
+        at_frac=at,
+        t_s=t_s,
+        impulse_Ns=grid("impulse_Ns") if kind == "impulse" else (),
+        force_N=grid("force_N") if kind == "push" else (),
+        duration_s=grid("duration_s") if kind == "push" else (),
+        points=tuple(points),
+        directions=tuple(float(x) for x in directions),
+    )
+    if any(x <= 0 for x in dist.duration_s):
+        d.bad("duration_s", f"= {list(dist.duration_s)!r} is not allowed: each must be > 0")
+    d.finish()
+    return dist
+
+
+def _search(top: _Table) -> SearchSpec | None:
+    """``[search]`` (None when absent): the bracket, the resolution and the probes."""
+    if "search" not in top.data:
+        return None
+    q = top.table("search", "[search] ")
+    search = SearchSpec(
+        low_Ns=q.number("low_Ns", 0.0, nonneg=True),
+        high_Ns=q.number("high_Ns", 30.0, positive=True),
+        resolution_Ns=q.number("resolution_Ns", 0.1, positive=True),
+        probes=q.number("probes", 7, integer=True),
+    )
+    q.finish()
+    _check_search(search, top.file)
+    return search
+
+
+def _check_search_and_disturbance(
+    search: SearchSpec | None, dist: DisturbanceSpec, file: str
+) -> None:
+    if search is not None:
+        if dist.kind != "impulse":
+            raise ValueError(
+                f"{file}: [search] needs [disturbance] kind = 'impulse' (it searches the "
+                "impulse magnitude); use a force x duration grid for pushes"
+            )
+        if dist.impulse_Ns:
+            raise ValueError(
+                f"{file}: [disturbance] impulse_Ns is not allowed with [search]: the search "
+                "chooses the magnitudes"
+            )
+        if dist.points or dist.directions != (1.0,):
+            raise ValueError(
+                f"{file}: [disturbance] points and directions need a grid study (no [search])"
+            )
+    elif dist.kind == "impulse" and not dist.impulse_Ns:
+        raise ValueError(
+            f"{file}: [disturbance] impulse_Ns is missing: give the magnitudes, or add [search]"
+        )
+    elif dist.kind == "push" and not (dist.force_N and dist.duration_s):
+        raise ValueError(f"{file}: [disturbance] a push needs force_N and duration_s")
+
+
+def _bound(top: _Table) -> BoundSpec:
+    """``[bound]``: whether to compute the physical limit, and its keywords."""
+    b = top.table("bound", "[bound] ")
+    bound = BoundSpec(enabled=b.get("enabled", False, bool), params=_params(b, "params"))
+    b.finish()
+    return bound
+
+
+def _output(top: _Table) -> OutputSpec:
+    """``[output]``: trajectories, LaTeX, plots (each plot needs its kind of study)."""
+    has_search = "search" in top.data  # declared, even if it has a mistake of its own
+    o = top.table("output", "[output] ")
+    plots = o.get("plots", [], list)
+    if not all(isinstance(p, str) and p in PLOT_KINDS for p in plots):
+        o.bad("plots", f"= {plots!r} is not allowed: each of {', '.join(PLOT_KINDS)}")
+        plots = [p for p in plots if isinstance(p, str) and p in PLOT_KINDS]
+    output = OutputSpec(
+        trajectories=o.get("trajectories", False, bool),
+        trajectory_dt_s=o.number("trajectory_dt_s", 0.01, positive=True),
+        latex=o.get("latex", False, bool),
+        plots=tuple(plots),
+    )
+    o.finish()
+    if "bars" in output.plots and not has_search:
+        o.bad("plots", "'bars' (the Fig. 6 look-alike) needs a [search] study")
+    if "animation" in output.plots and has_search:
+        o.bad("plots", "'animation' needs a grid study (fixed pushes, no [search])")
+    for p in ("response", "compare"):
+        if p in output.plots and not output.trajectories:
+            o.bad("plots", f"{p!r} needs [output] trajectories = true")
+    return output
+
+
+def _controller_list(top: _Table, model: ModelSpec) -> tuple[ControllerSpec, ...]:
+    """``[[controller]]`` entries, each expanded over its sweep; (name, variant) unique."""
+    file = top.file
+    ctrl_list = top.get("controller", [])
+    if not isinstance(ctrl_list, list) or not ctrl_list:
+        raise ValueError(f"{file}: [[controller]] is missing: a study needs at least one")
+    paper = paper_data()
+    out = []
+    for i, entry in enumerate(ctrl_list):
+        try:
+            out.extend(_controllers(entry, i, file, paper, _is_fig4(model)))
+        except ValueError as err:
+            top.errors.add(str(err))
+    seen = set()
+    for c in out:
+        if (c.name, c.variant) in seen:
+            top.errors.add(
+                f"{file}: [[controller]] {c.name!r} variant {c.variant!r} appears twice; "
+                "give each entry a distinct variant"
+            )
+        seen.add((c.name, c.variant))
+    return tuple(out)
 
 
 PLANT_KEYS = ("mass", "length", "com")
@@ -620,31 +769,35 @@ def _check_search(s: SearchSpec, file: str) -> None:
         )
 
 
-def _failure(data, file: str) -> Params:
-    t = _Table(data, "[failure] ", file)
+def _failure(top: _Table) -> Params:
+    """``[failure]``: the keywords of :class:`FailureCriteria`, checked by building it."""
+    t = top.table("failure", "[failure] ")
     defaults = FailureCriteria().as_dict()
     values = {}
     for key, default in defaults.items():
         v = t.get(key, default)
         if key == "foot_m":
             if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(_is(x, float) for x in v)):
-                raise t.err(key, f"= {v!r} is not allowed: it must be [lo, hi] in metres")
+                t.bad(key, f"= {v!r} is not allowed: it must be [lo, hi] in metres")
+                v = default
             v = [float(x) for x in v]
         elif key == "torso_above_horizontal":
             if not isinstance(v, bool):
-                raise t.err(key, f"= {v!r} is not allowed: it must be true or false")
+                t.bad(key, f"= {v!r} is not allowed: it must be true or false")
+                v = default
         elif key == "friction" and (v is None or v == "none"):
             v = None
         elif not _is(v, float):
-            raise t.err(key, f"= {v!r} is not allowed: it must be a number")
+            t.bad(key, f"= {v!r} is not allowed: it must be a number")
+            v = default
         else:
             v = float(v)
         values[key] = v
     t.finish()
     try:
         FailureCriteria(**{k: tuple(v) if k == "foot_m" else v for k, v in values.items()})
-    except ValueError as err:
-        raise ValueError(f"{file}: [failure] {err}") from None
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{top.file}: [failure] {err}") from None
     return _freeze(values)
 
 
@@ -680,6 +833,8 @@ def _controllers(entry, i: int, file: str, paper: dict, fig4: bool = True) -> li
             raise t.err(f"sweep.{k}", f"= {values!r} is not allowed: give a non-empty list")
         if k in dict(params):
             raise t.err(f"sweep.{k}", "is also in params: give it in one place")
+    if math.prod(len(v) for v in sweep.values()) > MAX_GRID_POINTS:
+        raise t.err("sweep", f"has more than {MAX_GRID_POINTS} combinations, which is not allowed")
     base = variant or ("default" if not params else _label(params))
     if not sweep:
         return [ControllerSpec(name, base, params, paper_key)]
@@ -722,22 +877,26 @@ def check_runnable(study: Study) -> dict[tuple[str, str], str]:
     from lab.core.models import build_model
 
     model = build_model(_model_params(study.model))
+    errors = _Errors(study.path)
     kinds = {}
     for c in study.controllers:
         allowed = controllers.parameters(c.name)
         unknown = [k for k, _ in c.params if k not in allowed]
         if unknown:
-            raise ValueError(
+            errors.add(
                 f"{study.path}: [[controller]] {c.name!r} params.{unknown[0]} is not a "
                 f"parameter of {c.name!r}; allowed: {', '.join(allowed)}"
             )
+            continue
         try:
             ctrl = controllers.make(c.name, model, **resolved_controller_params(study, c))
         except (TypeError, ValueError) as err:
-            raise ValueError(
+            errors.add(
                 f"{study.path}: [[controller]] {c.name!r} variant {c.variant!r} params: {err}"
-            ) from None
+            )
+            continue
         kinds[(c.name, c.variant)] = getattr(ctrl, "kind", "continuous")
+    errors.raise_if_any()
     return kinds
 
 
