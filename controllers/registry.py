@@ -8,6 +8,7 @@ that lists what is allowed, never silently ignored.
 from __future__ import annotations
 
 import inspect
+import math
 from collections.abc import Callable
 
 from lab.core.models import MODEL_PARAMS, make_model
@@ -82,6 +83,36 @@ def _factory(name: str):
         ) from None
 
 
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_like_default(name: str, key: str, value, default) -> None:
+    """A parameter whose default is a bool, a number, a string or a tuple of numbers
+    must be one too (a tuple: as many finite numbers), else a ``ValueError`` naming it."""
+    if isinstance(default, bool):
+        ok, want = isinstance(value, bool), "true or false"
+    elif isinstance(default, int):
+        ok, want = isinstance(value, int) and not isinstance(value, bool), "an integer"
+    elif isinstance(default, float):
+        ok, want = _is_number(value) and math.isfinite(value), "a finite number"
+    elif isinstance(default, str):
+        ok, want = isinstance(value, str), "a string"
+    elif isinstance(default, tuple) and default and all(_is_number(x) for x in default):
+        ok = (
+            isinstance(value, (list, tuple))
+            and len(value) == len(default)
+            and all(_is_number(x) and math.isfinite(x) for x in value)
+        )
+        want = f"{len(default)} finite numbers"
+    else:
+        return
+    if not ok:
+        raise ValueError(
+            f"{key} = {value!r} is not allowed for controller {name!r}: it must be {want}"
+        )
+
+
 def make(name: str, model, **params):
     """Build controller ``name`` for ``model``."""
     factory = _factory(name)
@@ -92,7 +123,17 @@ def make(name: str, model, **params):
             f"unknown parameter(s) {unknown} for controller {name!r}; "
             f"allowed: {', '.join(allowed) or '(none)'}"
         )
-    ctrl = factory(model, **params)
+    for k, v in params.items():
+        _check_like_default(name, k, v, allowed[k])
+    try:
+        ctrl = factory(model, **params)
+    except (TypeError, ValueError, ArithmeticError, IndexError, KeyError) as err:
+        # A parameter whose default gives no type (None: a matrix, an option) can still
+        # be wrong in a way the factory only finds by using it: say which were given.
+        if not params or (isinstance(err, ValueError) and any(k in str(err) for k in params)):
+            raise
+        given = ", ".join(f"{k} = {v!r}" for k, v in params.items())
+        raise ValueError(f"controller {name!r} with {given} is not allowed: {err}") from None
     if not hasattr(ctrl, "name"):
         try:
             ctrl.name = name

@@ -189,7 +189,7 @@ def load_recording(path, baseline: bool = False) -> Recording:
     path = Path(path)
     try:
         df = pd.read_csv(path, comment="#", skipinitialspace=True)
-    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError) as err:
+    except (OSError, UnicodeDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError) as err:
         raise ValueError(f"{path}: cannot read the recording: {err}") from None
     missing = [c for c in COLUMNS if c not in df.columns]
     if missing:
@@ -201,7 +201,10 @@ def load_recording(path, baseline: bool = False) -> Recording:
     data = df[["t_s", *names]].apply(pd.to_numeric, errors="coerce").to_numpy(float)
     if not np.isfinite(data).all():
         row = int(np.flatnonzero(~np.isfinite(data).all(axis=1))[0])
-        raise ValueError(f"{path}: row {row + 1} has a missing or non-numeric value")
+        column = ["t_s", *names][int(np.flatnonzero(~np.isfinite(data[row]))[0])]
+        raise ValueError(
+            f"{path}: row {row + 1}, column {column}, has a missing or non-numeric value"
+        )
     t = data[:, 0]
     if t.size < 2 or not (np.diff(t) > 0).all():
         raise ValueError(f"{path}: t_s must increase strictly, over at least two rows")

@@ -12,17 +12,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lab.core.params import check_positive, check_range
+from lab.core.params import as_real, check_positive, check_range
 
 
 def _check_point(link: int, at: float) -> None:
-    if not isinstance(link, (int, np.integer)):
+    if isinstance(link, bool) or not isinstance(link, (int, np.integer)):
         raise ValueError(f"link = {link!r} is not allowed: it must be an integer link index")
     check_range("at", at, 0.0, 1.0)
 
 
 def _check_time(t: float) -> None:
-    if not math.isfinite(float(t)) or t < 0:
+    if not math.isfinite(as_real("t", t)) or t < 0:
         raise ValueError(f"t = {t!r} is not allowed: it must be a finite time >= 0 s")
 
 
@@ -38,7 +38,7 @@ class Impulse:
     t: float = 0.0
 
     def __post_init__(self) -> None:
-        if not math.isfinite(float(self.magnitude_Ns)):
+        if not math.isfinite(as_real("magnitude_Ns", self.magnitude_Ns)):
             raise ValueError(
                 f"magnitude_Ns = {self.magnitude_Ns!r} is not allowed: it must be finite"
             )
@@ -72,7 +72,7 @@ class Push:
     t: float = 0.0
 
     def __post_init__(self) -> None:
-        if not math.isfinite(float(self.force_N)):
+        if not math.isfinite(as_real("force_N", self.force_N)):
             raise ValueError(f"force_N = {self.force_N!r} is not allowed: it must be finite")
         check_positive("duration_s", self.duration_s)
         _check_point(self.link, self.at)

@@ -14,9 +14,20 @@ from lab.core.paper import paper_data
 G_MPS2 = 9.81  # [m/s^2] gravity, the value the paper uses below Eq. (5)
 
 
+def as_real(name: str, value) -> float:
+    """``value`` (a real number, not a bool or a string) as float, or raise
+    ``ValueError`` naming the parameter."""
+    if isinstance(value, (bool, str, bytes)):
+        raise ValueError(f"{name} = {value!r} is not allowed: it must be a number")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} = {value!r} is not allowed: it must be a number") from None
+
+
 def check_positive(name: str, value: float) -> float:
     """Return ``value`` as float, or raise ``ValueError`` naming the parameter."""
-    v = float(value)
+    v = as_real(name, value)
     if not math.isfinite(v) or v <= 0.0:
         raise ValueError(f"{name} = {value!r} is not allowed: it must be a finite number > 0")
     return v
@@ -25,7 +36,10 @@ def check_positive(name: str, value: float) -> float:
 def check_foot(name: str, value) -> tuple[float, float]:
     """``value`` as a ``(lo, hi)`` pair of floats with ``lo < 0 < hi`` (an interval about
     the ankle: the foot, in metres), or raise ``ValueError`` naming the parameter."""
-    lo, hi = (float(f) for f in value)
+    try:
+        lo, hi = (as_real(name, f) for f in value)
+    except (TypeError, ValueError):
+        lo = hi = math.nan  # not two numbers: the message below says what is needed
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < 0.0 < hi):
         raise ValueError(
             f"{name} = {value!r} is not allowed: it must be (lo, hi) with lo < 0 < hi [m] "
@@ -35,7 +49,7 @@ def check_foot(name: str, value) -> tuple[float, float]:
 
 
 def check_range(name: str, value: float, lo: float, hi: float) -> float:
-    v = float(value)
+    v = as_real(name, value)
     if not math.isfinite(v) or not lo <= v <= hi:
         raise ValueError(f"{name} = {value!r} is not allowed: it must lie in [{lo}, {hi}]")
     return v

@@ -26,6 +26,11 @@ from lab.core.params import check_positive
 from lab.sim import rollout
 from lab.sim.imperfections import Actuation, Measurement, Sensing
 
+# The most steps one trial may take: the per-step disturbance channels are arrays of
+# this length (80 MB each at 10^7), and 10^7 RK4 steps are about a minute and a half of
+# compiled rollout; the lab's trials are 5 * 10^4.
+MAX_STEPS = 10**7
+
 
 @dataclass
 class Trajectory:
@@ -99,8 +104,8 @@ def _channels(model, disturbances, n_steps, dt):
 def _record_stride(n_steps: int, dt: float, record_dt: float, period_steps: int = 0) -> int:
     """Steps per recorded sample: the largest divisor of the trial (and of the control
     period) not above ``record_dt / dt``."""
-    want = max(1, int(round(record_dt / dt)))
     base = math.gcd(n_steps, period_steps) if period_steps else n_steps
+    want = min(base, max(1, int(round(record_dt / dt))))  # no divisor of base exceeds it
     return max(d for d in range(1, want + 1) if base % d == 0)
 
 
@@ -139,7 +144,13 @@ def simulate(
     check_positive("t_final", t_final)
     check_positive("dt", dt)
     check_positive("record_dt", record_dt)
-    n_steps = int(round(t_final / dt))
+    n_steps = t_final / dt
+    if n_steps > MAX_STEPS:
+        raise ValueError(
+            f"t_final = {t_final!r} is not allowed with dt = {dt!r}: {n_steps:.3g} steps, at "
+            f"most {MAX_STEPS:.0e}"
+        )
+    n_steps = int(round(n_steps))
     if n_steps < 1 or abs(n_steps * dt - t_final) > 1e-9 * max(1.0, t_final):
         raise ValueError(
             f"t_final = {t_final!r} is not allowed with dt = {dt!r}: t_final must be a whole "
