@@ -10,14 +10,24 @@ cases while a run is still writing.
 Cases are shared between studies: a bisection probe of ``paper-fig6`` at 20.0 N s
 and the same trial in another study are one row.  ``study_cases`` records which
 study asked for which case, and as what (``trial``, ``probe``, ``bound``).
+
+A damaged store (a truncated or garbage file, one that fails SQLite's own check) and
+one written by a newer lab (``PRAGMA user_version`` above :data:`SCHEMA_VERSION`) are
+kept aside, renamed ``cases.<reason>-<time>.sqlite``, and a new store is started, with
+a one-line notice on stderr (:attr:`Store.notice`): its cases are computed again, and
+the old file is there to inspect.  A store locked by another process beyond the busy
+timeout is a ``ValueError`` saying so; it is never moved.  Two runs on one folder
+share the store: SQLite serializes their commits, and a case both compute is one row.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
 import sqlite3
+import sys
 import time
 from pathlib import Path
 
@@ -25,6 +35,9 @@ import numpy as np
 import pandas as pd
 
 STORE_NAME = "cases.sqlite"
+# The layout of the tables below; a store of a higher version is a newer lab's, not
+# readable here.  Stores written before the version was recorded have 0 (= 1).
+SCHEMA_VERSION = 1
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS cases (
@@ -81,20 +94,104 @@ def bytes_to_frame(blob: bytes) -> pd.DataFrame:
         return pd.DataFrame({k: z[k] for k in z.files})
 
 
-class Store:
-    """Read-write access for the driving process (one connection, one thread)."""
+def _writes(method):
+    """A write that finds the store locked beyond the busy timeout (another process
+    holding a long write) ends in a ``ValueError`` saying so, not an ``OperationalError``;
+    every case committed before it is kept."""
 
-    def __init__(self, folder: str | Path):
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except sqlite3.OperationalError as err:
+            if "locked" not in str(err) and "busy" not in str(err):
+                raise
+            raise ValueError(
+                f"the case store {self.path} stayed locked by another process for "
+                f"{self.timeout_s:g} s ({err}); the cases finished so far are kept: run "
+                "again to resume"
+            ) from None
+
+    return wrapper
+
+
+class _Unusable(Exception):
+    """The store file cannot be used as it is: ``reason`` is the file-name tag."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(detail)
+        self.reason = reason
+
+
+class Store:
+    """Read-write access for the driving process (one connection, one thread).
+
+    ``timeout_s`` is how long a write waits for another process's write to finish."""
+
+    def __init__(self, folder: str | Path, *, timeout_s: float = 30.0):
         folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ValueError(f"results folder {str(folder)!r} cannot be created: {err}") from None
         self.path = folder / STORE_NAME
-        self.con = sqlite3.connect(self.path, timeout=30.0)
-        self.con.execute("PRAGMA journal_mode=WAL")
-        # NORMAL: a committed transaction survives the process being killed (the WAL
-        # is in the OS's hands); only an OS crash or power loss could drop the last ones.
-        self.con.execute("PRAGMA synchronous=NORMAL")
-        self.con.executescript(_SCHEMA)
-        self.con.commit()
+        self.timeout_s = timeout_s
+        self.notice = ""  # set when a damaged or newer store was kept aside
+        self.kept_aside: Path | None = None
+        try:
+            self.con = self._open()
+        except _Unusable as why:
+            self.kept_aside = _keep_aside(self.path, why.reason)
+            self.notice = (
+                f"the case store {self.path} {why} ({why.reason}): kept it as "
+                f"{self.kept_aside.name} and started a new store; its cases run again"
+            )
+            print(f"balance-lab: warning: {self.notice}", file=sys.stderr)
+            self.con = self._open()
+
+    def _open(self) -> sqlite3.Connection:
+        """Connect, check the file and create the tables; ``_Unusable`` when it is
+        damaged or newer, ``ValueError`` when locked or unreadable."""
+        try:
+            con = sqlite3.connect(self.path, timeout=self.timeout_s)
+        except sqlite3.Error as err:
+            raise ValueError(f"the case store {self.path} cannot be opened: {err}") from None
+        try:
+            con.execute("PRAGMA journal_mode=WAL")
+            # NORMAL: a committed transaction survives the process being killed (the WAL
+            # is in the OS's hands); only an OS crash or power loss could drop the last.
+            con.execute("PRAGMA synchronous=NORMAL")
+            version = con.execute("PRAGMA user_version").fetchone()[0]
+            if version > SCHEMA_VERSION:
+                raise _Unusable(
+                    "newer-schema",
+                    f"was written by a newer balance-lab (schema {version}; this one "
+                    f"reads {SCHEMA_VERSION})",
+                )
+            check = con.execute("PRAGMA quick_check").fetchone()[0]
+            if check != "ok":
+                raise _Unusable("damaged", f"is damaged ({check})")
+            con.executescript(_SCHEMA)
+            if version < SCHEMA_VERSION:
+                con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            con.commit()
+            return con
+        except _Unusable:
+            con.close()
+            raise
+        except sqlite3.OperationalError as err:
+            con.close()
+            if "locked" in str(err) or "busy" in str(err):
+                raise ValueError(
+                    f"the case store {self.path} is locked by another process (waited "
+                    f"{self.timeout_s:g} s): let that run finish, or give another --out"
+                ) from None
+            if "malformed" in str(err) or "not a database" in str(err):
+                raise _Unusable("damaged", f"is damaged ({err})") from None
+            raise ValueError(f"the case store {self.path} cannot be used: {err}") from None
+        except sqlite3.DatabaseError as err:  # "file is not a database", "malformed"
+            con.close()
+            raise _Unusable("damaged", f"is damaged ({err})") from None
 
     def close(self) -> None:
         self.con.close()
@@ -127,6 +224,7 @@ class Store:
             "has_trajectory": bool(has_traj),
         }
 
+    @_writes
     def put(self, record: dict, description: dict) -> None:
         """Store one finished case and commit."""
         result = record.get("result")
@@ -154,6 +252,7 @@ class Store:
             return None
         return bytes_to_frame(row[0])
 
+    @_writes
     def forget_errors(self, keys=None) -> int:
         """Delete errored cases (all, or those in ``keys``) so that they run again."""
         if keys is None:
@@ -169,15 +268,18 @@ class Store:
         return {k for (k,) in self.con.execute("SELECT key FROM cases")}
 
     # --- bookkeeping ---------------------------------------------------------
+    @_writes
     def link(self, study: str, key: str, role: str, controller: str, variant: str) -> None:
         self.con.execute(
             "INSERT OR IGNORE INTO study_cases VALUES (?, ?, ?, ?, ?)",
             (study, key, role, controller, variant),
         )
 
+    @_writes
     def commit(self) -> None:
         self.con.commit()
 
+    @_writes
     def begin_run(self, study: str, resolved: dict) -> int:
         cur = self.con.execute(
             "INSERT INTO runs (study, resolved, started_at, status) VALUES (?, ?, ?, 'running')",
@@ -186,12 +288,30 @@ class Store:
         self.con.commit()
         return int(cur.lastrowid)
 
+    @_writes
     def end_run(self, run_id: int, wall_s: float, status: str = "done") -> None:
         self.con.execute(
             "UPDATE runs SET finished_at = ?, wall_s = ?, status = ? WHERE run_id = ?",
             (time.time(), wall_s, status, run_id),
         )
         self.con.commit()
+
+
+def _keep_aside(path: Path, reason: str) -> Path:
+    """Rename ``path`` (and its ``-wal`` and ``-shm`` files) to
+    ``cases.<reason>-<UTC time>.sqlite``, a name not yet taken; return the new path."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    for n in range(1000):
+        suffix = f"-{n}" if n else ""
+        aside = path.with_name(f"{path.stem}.{reason}-{stamp}{suffix}{path.suffix}")
+        if not aside.exists():
+            break
+    for extra in ("-wal", "-shm"):
+        side = path.with_name(path.name + extra)
+        if side.exists():
+            side.replace(aside.with_name(aside.name + extra))
+    path.replace(aside)
+    return aside
 
 
 def _connect_ro(path: Path) -> sqlite3.Connection:
@@ -209,7 +329,10 @@ def read_cases(folder: str | Path, study: str | None = None) -> pd.DataFrame:
         path = path / STORE_NAME
     if not path.exists():
         raise ValueError(f"no case store at {str(path)!r}")
-    con = _connect_ro(path)
+    try:
+        con = _connect_ro(path)
+    except sqlite3.Error as err:
+        raise ValueError(f"the case store {path} cannot be opened: {err}") from None
     try:
         if study is None:
             rows = con.execute(
@@ -228,6 +351,8 @@ def read_cases(folder: str | Path, study: str | None = None) -> pd.DataFrame:
             extra = [
                 {"study": study, "role": r[7], "controller": r[8], "variant": r[9]} for r in joined
             ]
+    except sqlite3.Error as err:
+        raise ValueError(f"the case store {path} cannot be read: {err}") from None
     finally:
         con.close()
     records = []
