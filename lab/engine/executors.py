@@ -1,11 +1,26 @@
-"""Executors: where cases run (this process, a process pool, a Dask cluster)."""
+"""Executors: where cases run (this process, a process pool, a Dask cluster).
+
+A process-pool worker ends within about a second of its driver's death, however the
+driver died (``kill -9`` included): on Linux the kernel sends it SIGKILL when the
+driver goes (``prctl(PR_SET_PDEATHSIG)``), and on every platform a thread in the worker
+watches its parent and ends the worker when the parent is gone (:func:`_worker_init`).
+A Dask cluster is not started by the lab (``--scheduler`` connects to one), so its
+workers are the cluster's to manage.
+"""
 
 from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
 import os
+import signal
 import sys
+import threading
+import time
+
+# How often a worker's watch thread looks for its parent [s]: the longest a worker
+# outlives its driver where the kernel's death signal is not available.
+PARENT_POLL_S = 0.5
 
 # --- executors ---------------------------------------------------------------------
 
@@ -55,7 +70,10 @@ def make_executor(jobs: int | None = None, scheduler: str | None = None):
         yield SerialExecutor(), "in-process (jobs = 1)", 1
         return
     method, ctx = _mp_context()
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
+    pool = cf.ProcessPoolExecutor(
+        max_workers=jobs, mp_context=ctx, initializer=_worker_init, initargs=(os.getpid(),)
+    )
+    with pool as ex:
         # Start every worker now, before the driver starts any thread (progress bar).
         for f in [ex.submit(_ready) for _ in range(jobs)]:
             f.result()
@@ -64,6 +82,28 @@ def make_executor(jobs: int | None = None, scheduler: str | None = None):
 
 def _ready() -> int:
     return os.getpid()
+
+
+def _worker_init(parent_pid: int) -> None:
+    """In each pool worker: end when the driver ``parent_pid`` dies.  The kernel's
+    parent-death signal (Linux) is immediate; the watch thread is the fallback (and
+    covers the parent having died before the signal was armed)."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            import ctypes
+
+            PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+    threading.Thread(
+        target=_watch_parent, args=(parent_pid,), name="watch-driver", daemon=True
+    ).start()
+
+
+def _watch_parent(parent_pid: int) -> None:
+    while os.getppid() == parent_pid:
+        time.sleep(PARENT_POLL_S)
+    os._exit(1)  # the driver is gone: nobody will read this worker's results
 
 
 def _mp_context():

@@ -1,2 +1,1 @@
-"""Reports: export, plots and animations.  They render what the store holds.
-"""
+"""Reports: export, plots and animations.  They render what the store holds."""

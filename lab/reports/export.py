@@ -28,7 +28,7 @@ from lab.analysis.robustness import ranking
 from lab.core.paper import ROOT
 from lab.engine.cases import package_versions
 from lab.engine.table import TIMING_COLUMNS
-from lab.reports import plots
+from lab.reports import atomic, plots
 
 MANIFEST_PACKAGES = (
     "balance-lab",
@@ -98,21 +98,24 @@ def write_study(study, table: pd.DataFrame, folder: Path, stats, store, latex=No
     """Write the table, its notes, the manifest, trajectories and plots of ``study``."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    table.to_csv(folder / "table.csv", index=False)
+    atomic.remove_stale(folder)  # temporary files of a writer killed mid-write
+    with atomic.replacing(folder / "table.csv") as tmp:
+        table.to_csv(tmp, index=False)
     files = ["table.csv"]
     if study.output.trajectories:
         files += write_trajectories(table, folder / "trajectories", store)
     if "ranking" in study.output.plots:
         rank = ranking(table)
-        rank.to_csv(folder / "ranking.csv", index=False)
-        (folder / "ranking.md").write_text(to_markdown(rank) + "\n")
+        with atomic.replacing(folder / "ranking.csv") as tmp:
+            rank.to_csv(tmp, index=False)
+        atomic.write_text(folder / "ranking.md", to_markdown(rank) + "\n")
         files += ["ranking.csv", "ranking.md"]
     files += [p.name for p in plots.make_plots(study, table, store, folder)]
     # After the plots, so that a plot's failure note reaches the Markdown.
-    (folder / "table.md").write_text(to_markdown(table))
+    atomic.write_text(folder / "table.md", to_markdown(table))
     files.append("table.md")
     if study.output.latex if latex is None else latex:
-        (folder / "table.tex").write_text(to_latex(table))
+        atomic.write_text(folder / "table.tex", to_latex(table))
         files.append("table.tex")
     manifest = {
         "study": study.name,
@@ -141,7 +144,7 @@ def write_study(study, table: pd.DataFrame, folder: Path, stats, store, latex=No
         "notes": list(table.attrs.get("notes") or []),
         "files": files,
     }
-    (folder / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str) + "\n")
+    atomic.write_text(folder / "manifest.json", json.dumps(manifest, indent=2, default=str) + "\n")
     return folder
 
 
@@ -162,7 +165,8 @@ def write_trajectories(table: pd.DataFrame, folder: Path, store) -> list[str]:
             continue
         folder.mkdir(parents=True, exist_ok=True)
         name = _slug(row["controller"], row["variant"], f"{row['impulse_Ns']:g}Ns") + ".csv"
-        frame.to_csv(folder / name, index=False)
+        with atomic.replacing(folder / name) as tmp:
+            frame.to_csv(tmp, index=False)
         out.append(f"trajectories/{name}")
     return out
 

@@ -24,15 +24,19 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from lab.analysis.robustness import lip_push_limit_N, lip_reference, ranking  # noqa: E402
+from lab.reports import atomic  # noqa: E402
 
 
 def save(fig, path) -> Path:
-    """Lay out, write (creating the folder) and close a figure; return its path."""
+    """Lay out, write (creating the folder; atomically: :mod:`lab.reports.atomic`) and
+    close a figure; return its path."""
     path = Path(path)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        fig.tight_layout()
+        with atomic.replacing(path) as tmp:
+            fig.savefig(tmp, dpi=120, format=path.suffix.lstrip(".") or None)
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -268,9 +272,7 @@ def _push_maps(study, table: pd.DataFrame, folder: Path) -> list[Path]:
         name = _slug(
             "push_map", f"link{link}", f"at{at:g}", "fwd" if sign > 0 else "back", *key[3:]
         )
-        out.append(
-            plot_push_map(g, folder / f"{name}.png", model, f"{study.name}: {where}")
-        )
+        out.append(plot_push_map(g, folder / f"{name}.png", model, f"{study.name}: {where}"))
     return out
 
 
