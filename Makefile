@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test fuzz lint bench clean
+.PHONY: run test fuzz lint bench bench-memory clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -27,6 +27,10 @@ fuzz: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/balance-lab bench
+
+# Peak memory of the driver over a 1,000- and a 10,000-trial sweep (about a minute).
+bench-memory: $(STAMP)
+	$(BIN)/python benchmarks/sweep_memory.py
 
 clean:
 	rm -rf $(VENV) results .pytest_cache
