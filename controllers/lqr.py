@@ -15,8 +15,11 @@ R_FIG4 = (100.0, 100.0)
 
 
 def _diag(name: str, values, size: int) -> np.ndarray:
-    arr = np.asarray(values, dtype=float)
-    if arr.ndim == 1:
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):  # not numbers, or ragged: the message below says
+        arr = np.empty(0)
+    if arr.ndim == 1 and arr.size == size:  # (another length: not a size x size diagonal)
         arr = np.diag(arr)
     if arr.shape != (size, size) or not np.isfinite(arr).all():
         raise ValueError(

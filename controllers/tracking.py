@@ -282,8 +282,11 @@ class ModelTracking:
 
     @staticmethod
     def _gains(name, values):
-        arr = np.asarray(values, dtype=float)
-        if arr.ndim == 1:
+        try:
+            arr = np.asarray(values, dtype=float)
+        except (TypeError, ValueError):  # not numbers, or ragged: the message below says
+            arr = np.empty(0)
+        if arr.ndim == 1 and arr.size == 4:  # (another length: not 4 diagonal gains)
             arr = np.diag(arr)
         if arr.shape != (4, 4) or not np.isfinite(arr).all():
             raise ValueError(f"{name} = {values!r} is not allowed: it needs 4 diagonal gains")

@@ -20,7 +20,7 @@ import string
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import controllers
@@ -262,6 +262,11 @@ def simulate_arguments(draw):
 @given(simulate_arguments())
 def test_simulate_runs_or_names_the_argument(arguments):
     kw, push, args, names = arguments
+    t_final, dt = kw["t_final"], kw["dt"]
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (t_final, dt)):
+        # A valid trial of 2 * 10^4 to 10^7 steps is not bad input, only long (up to
+        # ~100 s): leave it out, so that the property stays fast.
+        assume(not (dt > 0 and math.isfinite(t_final / dt) and 2e4 < t_final / dt <= 1e7))
     model, ctrl = _dip_lqr()
     try:
         if push == "impulse":
@@ -287,6 +292,7 @@ def test_simulate_runs_or_names_the_argument(arguments):
         ({"t_final": 0.01, "dt": 1e-12}, "dt"),  # 10^10 steps: was a MemoryError
         ({"t_final": 0.01, "dt": 1e-3, "record_dt": 1e300}, None),  # was a hang
         ({"t_final": "0.01"}, "t_final"),  # a string: was accepted by float()
+        ({"t_final": 0.01, "dt": 1e-3, "x0": ""}, "x0"),  # was numpy's message alone
     ],
 )
 def test_what_fuzzing_found_in_simulate(kw, name):
@@ -299,6 +305,19 @@ def test_what_fuzzing_found_in_simulate(kw, name):
         return
     with pytest.raises(ValueError, match=name):
         lab.simulate(model, ctrl, **kw)
+
+
+def test_what_fuzzing_found_in_controllers_and_studies():
+    """Found by ``make fuzz``: a 200,000-value Q was made a 200,000 x 200,000 diagonal
+    (a 298 GiB MemoryError) before its length was checked; a sensing delay given as a
+    string reached ``float()``."""
+    with pytest.raises(ValueError, match="Q = "):
+        controllers.make("clqr", _model("clqr"), Q=[1.0] * 200_000)
+    with pytest.raises(ValueError, match="Kp = "):
+        controllers.make("tracking", _model("tracking"), Kp=[1.0] * 200_000)
+    bad = {**BASE, "sensing": {"delay_s": ""}}
+    with pytest.raises(ValueError, match=r"fz\.toml.*delay_s"):
+        S.from_dict(bad, file=FILE)
 
 
 # --- compare-human recordings ---------------------------------------------------------

@@ -13,13 +13,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from lab.core.params import ChainParams, check_positive, check_range
+from lab.core.params import ChainParams, as_real, check_positive, check_range
 
 VELOCITY_SOURCES = ("true", "finite_difference")
 
 
 def _nonneg(name: str, value: float) -> float:
-    v = float(value)
+    v = as_real(name, value)
     if not math.isfinite(v) or v < 0:
         raise ValueError(f"{name} = {value!r} is not allowed: it must be a finite number >= 0")
     return v

@@ -161,7 +161,12 @@ def simulate(
             f"controller was built for a model with nq = {controller.model.nq}, "
             f"but the simulated model has nq = {model.nq}"
         )
-    x0 = np.zeros(model.nx) if x0 is None else np.asarray(x0, dtype=float).ravel()
+    try:
+        x0 = np.zeros(model.nx) if x0 is None else np.asarray(x0, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"x0 = {x0!r} is not allowed: it must be {model.nx} finite numbers"
+        ) from None
     if x0.shape != (model.nx,) or not np.isfinite(x0).all():
         raise ValueError(f"x0 = {x0!r} is not allowed: it must be {model.nx} finite numbers")
     criteria = criteria or FailureCriteria()
