@@ -143,7 +143,7 @@ class Store:
         except _Unusable as why:
             self.kept_aside = _keep_aside(self.path, why.reason)
             self.notice = (
-                f"the case store {self.path} {why} ({why.reason}): kept it as "
+                f"the case store {self.path} {why}: kept it as "
                 f"{self.kept_aside.name} and started a new store; its cases run again"
             )
             print(f"balance-lab: warning: {self.notice}", file=sys.stderr)
