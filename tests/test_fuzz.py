@@ -133,8 +133,8 @@ def _set(data: dict, section: str, key: str, value) -> None:
             table[p] = {}
         table = table[p]
     table[last] = value
-    if section == "search":  # a search study has no impulse list
-        data["disturbance"].pop("impulse_Ns", None)
+    if section == "search" and isinstance(data.get("disturbance"), dict):
+        data["disturbance"].pop("impulse_Ns", None)  # a search study has no impulse list
 
 
 MUTATION = st.one_of(
@@ -318,6 +318,10 @@ def test_what_fuzzing_found_in_controllers_and_studies():
     bad = {**BASE, "sensing": {"delay_s": ""}}
     with pytest.raises(ValueError, match=r"fz\.toml.*delay_s"):
         S.from_dict(bad, file=FILE)
+    # a link of 1e300 m overflowed (OverflowError) when its inertia was computed
+    huge = {**BASE, "model": {"params": {"L2": 1e300}}}
+    with pytest.raises(ValueError, match=r"fz\.toml.*length_m = 1e\+300.*\(0, 1000\]"):
+        S.from_dict(huge, file=FILE)
 
 
 # --- compare-human recordings ---------------------------------------------------------

@@ -60,6 +60,12 @@ def check_range(name: str, value: float, lo: float, hi: float) -> float:
 HIP_TORQUE_LIMIT_NM = 1000.0  # [N m]
 
 
+# Bounds on a link, far beyond any body this lab models: a value past them is a slip
+# (of units, of a digit), and far past them the model's terms overflow (L = 1e300 m).
+MAX_LINK_MASS_KG = 1e6  # [kg]
+MAX_LINK_LENGTH_M = 1e3  # [m]
+
+
 @dataclass(frozen=True)
 class Link:
     """One rigid link of a planar chain.
@@ -77,11 +83,15 @@ class Link:
 
     def __post_init__(self) -> None:
         label = self.name or "link"
-        check_positive(f"{label}.mass_kg", self.mass_kg)
-        check_positive(f"{label}.length_m", self.length_m)
+        for key, top in (("mass_kg", MAX_LINK_MASS_KG), ("length_m", MAX_LINK_LENGTH_M)):
+            value = getattr(self, key)
+            if not 0.0 < check_positive(f"{label}.{key}", value) <= top:
+                raise ValueError(
+                    f"{label}.{key} = {value!r} is not allowed: it must lie in (0, {top:g}]"
+                )
         check_range(f"{label}.com_frac", self.com_frac, 0.0, 1.0)
         if self.inertia_kgm2 is not None:
-            v = float(self.inertia_kgm2)
+            v = as_real(f"{label}.inertia_kgm2", self.inertia_kgm2)
             if not math.isfinite(v) or v < 0.0:
                 raise ValueError(
                     f"{label}.inertia_kgm2 = {self.inertia_kgm2!r} is not allowed: "
