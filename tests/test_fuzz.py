@@ -28,18 +28,11 @@ import lab
 from lab.analysis.human import load_recording
 from lab.engine import study as S
 
-settings.register_profile(
-    "default",
-    deadline=None,  # the first example of a test builds CasADi functions (~0.5 s)
-    derandomize=True,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
-)
-settings.register_profile(
-    "fuzz",
-    deadline=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
-)
-PROFILE = os.environ.get("HYPOTHESIS_PROFILE", "default")
+_QUIET = [HealthCheck.too_slow, HealthCheck.function_scoped_fixture]
+# deadline None: the first example of a test builds CasADi functions (~0.5 s)
+settings.register_profile("lab-test", deadline=None, derandomize=True, suppress_health_check=_QUIET)
+settings.register_profile("fuzz", deadline=None, derandomize=False, suppress_health_check=_QUIET)
+PROFILE = "fuzz" if os.environ.get("HYPOTHESIS_PROFILE") == "fuzz" else "lab-test"
 settings.load_profile(PROFILE)
 SCALE = 20 if PROFILE == "fuzz" else 1
 
