@@ -274,7 +274,8 @@ def test_simulate_runs_or_names_the_argument(arguments):
     except ValueError as err:
         assert names and any(n in str(err) for n in names), (str(err), names)
         return
-    assert tr.t[-1] == pytest.approx(kw["t_final"], abs=kw["dt"])  # ran to t_final
+    t_end, dt = float(kw["t_final"]), float(kw["dt"])
+    assert tr.t[-1] == pytest.approx(t_end, abs=dt)  # ran to t_final, to a step
     assert np.isfinite(tr.t).all()
 
 
@@ -298,6 +299,14 @@ def test_what_fuzzing_found_in_simulate(kw, name):
         return
     with pytest.raises(ValueError, match=name):
         lab.simulate(model, ctrl, **kw)
+
+
+def test_huge_integer_times_are_taken_as_floats():
+    """Found by ``make fuzz``: ``t_final = 2**64, dt = 2**60`` (16 steps, valid) ended in
+    numpy's ``OverflowError`` (Python ints past 2**63 in integer arithmetic)."""
+    model, ctrl = _dip_lqr()
+    tr = lab.simulate(model, ctrl, t_final=2**64, dt=2**60, record_dt=2**60)
+    assert tr.t[-1] == 2.0**64 and len(tr.t) == 17  # 16 steps of 2**60 s, each recorded
 
 
 def test_what_fuzzing_found_in_controllers_and_studies():

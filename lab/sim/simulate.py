@@ -141,9 +141,10 @@ def simulate(
     otherwise keeps solving for seconds after a fall.  Continuous controllers are one
     compiled rollout and always run to ``t_final``.
     """
-    check_positive("t_final", t_final)
-    check_positive("dt", dt)
-    check_positive("record_dt", record_dt)
+    # as floats: a huge Python int (2**63) overflowed numpy's integer arithmetic
+    t_final = check_positive("t_final", t_final)
+    dt = check_positive("dt", dt)
+    record_dt = check_positive("record_dt", record_dt)
     n_steps = t_final / dt
     if n_steps > MAX_STEPS:
         raise ValueError(
