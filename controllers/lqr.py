@@ -37,7 +37,16 @@ def lqr_weights(model, Q=None, R=None) -> tuple[np.ndarray, np.ndarray]:
         Q = Q_FIG4 if n == 2 else (1e4,) + (1e6,) * (n - 1) + (1.0,) + (10.0,) * (n - 1)
     if R is None:
         R = (100.0,) * n
-    return _diag("Q", Q, model.nx), _diag("R", R, model.nu)
+    Qm, Rm = _diag("Q", Q, model.nx), _diag("R", R, model.nu)
+    # An LQR needs Q symmetric positive semidefinite and R symmetric positive definite
+    # (R = [-1, 1] made a QP that OSQP refused with a bare error code: found by fuzzing).
+    for name, W, given, strict in (("Q", Qm, Q, False), ("R", Rm, R, True)):
+        lowest = np.linalg.eigvalsh((W + W.T) / 2).min()
+        scale = 1e-12 * max(1.0, np.abs(W).max())  # rounding of a PSD matrix's zero eigenvalue
+        if not np.allclose(W, W.T) or lowest < -scale or (strict and lowest <= 0):
+            kind = "positive definite" if strict else "positive semidefinite"
+            raise ValueError(f"{name} = {given!r} is not allowed: it must be symmetric {kind}")
+    return Qm, Rm
 
 
 def lqr_gain(model, Q=None, R=None) -> np.ndarray:

@@ -315,6 +315,8 @@ def test_what_fuzzing_found_in_controllers_and_studies():
     string reached ``float()``."""
     with pytest.raises(ValueError, match="Q = "):
         controllers.make("clqr", _model("clqr"), Q=[1.0] * 200_000)
+    with pytest.raises(ValueError, match="R = .*positive definite"):  # OSQP's bare code 4
+        controllers.make("clqr", _model("clqr"), R=[-1.0, 1])
     with pytest.raises(ValueError, match="Kp = "):
         controllers.make("tracking", _model("tracking"), Kp=[1.0] * 200_000)
     bad = {**BASE, "sensing": {"delay_s": ""}}
