@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test docs lint bench clean
+.PHONY: run test docs fuzz lint bench bench-memory clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -27,8 +27,17 @@ test: $(STAMP)
 docs: $(STAMP)
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
 
+# The property tests of tests/test_fuzz.py with the "fuzz" Hypothesis profile: twenty
+# times the examples of `make test`, fresh random draws; prints how many ran.
+fuzz: $(STAMP)
+	HYPOTHESIS_PROFILE=fuzz $(BIN)/python -m pytest -q tests/test_fuzz.py --hypothesis-show-statistics
+
 bench: $(STAMP)
 	$(BIN)/balance-lab bench
+
+# Peak memory of the driver over a 1,000- and a 10,000-trial sweep (about a minute).
+bench-memory: $(STAMP)
+	$(BIN)/python -m lab.cli.bench_memory
 
 clean:
 	rm -rf $(VENV) results site build .pytest_cache

@@ -14,9 +14,20 @@ from lab.core.paper import paper_data
 G_MPS2 = 9.81  # [m/s^2] gravity, the value the paper uses below Eq. (5)
 
 
+def as_real(name: str, value) -> float:
+    """``value`` (a real number, not a bool or a string) as float, or raise
+    ``ValueError`` naming the parameter."""
+    if isinstance(value, (bool, str, bytes)):
+        raise ValueError(f"{name} = {value!r} is not allowed: it must be a number")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} = {value!r} is not allowed: it must be a number") from None
+
+
 def check_positive(name: str, value: float) -> float:
     """Return ``value`` as float, or raise ``ValueError`` naming the parameter."""
-    v = float(value)
+    v = as_real(name, value)
     if not math.isfinite(v) or v <= 0.0:
         raise ValueError(f"{name} = {value!r} is not allowed: it must be a finite number > 0")
     return v
@@ -25,7 +36,10 @@ def check_positive(name: str, value: float) -> float:
 def check_foot(name: str, value) -> tuple[float, float]:
     """``value`` as a ``(lo, hi)`` pair of floats with ``lo < 0 < hi`` (an interval about
     the ankle: the foot, in metres), or raise ``ValueError`` naming the parameter."""
-    lo, hi = (float(f) for f in value)
+    try:
+        lo, hi = (as_real(name, f) for f in value)
+    except (TypeError, ValueError):
+        lo = hi = math.nan  # not two numbers: the message below says what is needed
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < 0.0 < hi):
         raise ValueError(
             f"{name} = {value!r} is not allowed: it must be (lo, hi) with lo < 0 < hi [m] "
@@ -35,7 +49,7 @@ def check_foot(name: str, value) -> tuple[float, float]:
 
 
 def check_range(name: str, value: float, lo: float, hi: float) -> float:
-    v = float(value)
+    v = as_real(name, value)
     if not math.isfinite(v) or not lo <= v <= hi:
         raise ValueError(f"{name} = {value!r} is not allowed: it must lie in [{lo}, {hi}]")
     return v
@@ -44,6 +58,12 @@ def check_range(name: str, value: float, lo: float, hi: float) -> float:
 # The stated limit on every joint above the ankle, shared by the recoverability bound,
 # its planner and the controllers that respect it (2.5x the 400 N m copr uses at most).
 HIP_TORQUE_LIMIT_NM = 1000.0  # [N m]
+
+
+# Bounds on a link, far beyond any body this lab models: a value past them is a slip
+# (of units, of a digit), and far past them the model's terms overflow (L = 1e300 m).
+MAX_LINK_MASS_KG = 1e6  # [kg]
+MAX_LINK_LENGTH_M = 1e3  # [m]
 
 
 @dataclass(frozen=True)
@@ -63,11 +83,15 @@ class Link:
 
     def __post_init__(self) -> None:
         label = self.name or "link"
-        check_positive(f"{label}.mass_kg", self.mass_kg)
-        check_positive(f"{label}.length_m", self.length_m)
+        for key, top in (("mass_kg", MAX_LINK_MASS_KG), ("length_m", MAX_LINK_LENGTH_M)):
+            value = getattr(self, key)
+            if not 0.0 < check_positive(f"{label}.{key}", value) <= top:
+                raise ValueError(
+                    f"{label}.{key} = {value!r} is not allowed: it must lie in (0, {top:g}]"
+                )
         check_range(f"{label}.com_frac", self.com_frac, 0.0, 1.0)
         if self.inertia_kgm2 is not None:
-            v = float(self.inertia_kgm2)
+            v = as_real(f"{label}.inertia_kgm2", self.inertia_kgm2)
             if not math.isfinite(v) or v < 0.0:
                 raise ValueError(
                     f"{label}.inertia_kgm2 = {self.inertia_kgm2!r} is not allowed: "

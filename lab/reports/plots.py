@@ -30,15 +30,19 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from lab.analysis.robustness import lip_push_limit_N, lip_reference, ranking  # noqa: E402
+from lab.reports import atomic  # noqa: E402
 
 
 def save(fig, path) -> Path:
-    """Lay out, write (creating the folder) and close a figure; return its path."""
+    """Lay out, write (creating the folder; atomically: :mod:`lab.reports.atomic`) and
+    close a figure; return its path."""
     path = Path(path)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        fig.tight_layout()
+        with atomic.replacing(path) as tmp:
+            fig.savefig(tmp, dpi=120, format=path.suffix.lstrip(".") or None)
+    finally:
+        plt.close(fig)
     return path
 
 
