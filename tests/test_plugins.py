@@ -64,13 +64,14 @@ def _same_behaviour(table):
     tree = table[table.controller == "lqr"].drop(columns=NAMING).reset_index(drop=True)
     assert len(plug) == 2
     # No tolerance: the same compiled law on the same plant gives the same floats.
-    assert plug.drop(columns=list(executors_timing())).equals(
-        tree.drop(columns=list(executors_timing()))
+    timing = list(executors_timing())  # the measured columns present in this table
+    assert plug.drop(columns=timing, errors="ignore").equals(
+        tree.drop(columns=timing, errors="ignore")
     )
 
 
 def executors_timing():
-    from lab.engine.cases import TIMING_COLUMNS
+    from lab.engine.table import TIMING_COLUMNS
 
     return TIMING_COLUMNS
 
