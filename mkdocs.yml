@@ -54,7 +54,9 @@ nav:
       - Running studies: running.md
   - Results beside the paper: results.md
   - The bound: bound.md
+  - The atlas: atlas.md
   - Robustness: robustness.md
+  - Reliability: reliability.md
   - Performance: performance.md
   - Real time: realtime.md
   - How-to:
