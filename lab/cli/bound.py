@@ -16,17 +16,7 @@ from lab.core.params import HIP_TORQUE_LIMIT_NM
 
 def _cli(args) -> int:
     model = make_model(*parse_model(args.model))
-    limit = None if args.hip_limit <= 0 else args.hip_limit
-    kw = dict(
-        foot=tuple(args.foot),
-        friction=args.friction,
-        torque_limit_Nm=limit,
-        hip_locked=args.hip_locked,
-        horizon_s=args.horizon,
-        degree=args.degree,
-    )
-    if args.hip_range is not None:
-        kw["joint_range_rad"] = [None, (-args.hip_range, args.hip_range)]
+    kw = program_kwargs(args)
     grids = [args.intervals] if not args.refine else [args.intervals * 2**i for i in range(4)]
     res = None
     for n in grids:
@@ -61,6 +51,18 @@ def add_cli(subparsers) -> None:
             "The last line printed is the bound in N s."
         ),
     )
+    add_program_arguments(p)
+    p.add_argument(
+        "--refine",
+        action="store_true",
+        help="also solve on 2x, 4x, 8x the intervals and print the table",
+    )
+    p.set_defaults(func=_cli)
+
+
+def add_program_arguments(p) -> None:
+    """The options of the bound's program, shared by ``bound`` and ``kernel``: the
+    model, the ground (foot, friction), the limits and the grid."""
     p.add_argument(
         "--model",
         default="fig4",
@@ -100,9 +102,19 @@ def add_cli(subparsers) -> None:
     p.add_argument("--horizon", type=float, default=DEFAULT_HORIZON_S, metavar="S")
     p.add_argument("--intervals", type=int, default=DEFAULT_INTERVALS, metavar="N")
     p.add_argument("--degree", type=int, default=DEFAULT_DEGREE, metavar="P")
-    p.add_argument(
-        "--refine",
-        action="store_true",
-        help="also solve on 2x, 4x, 8x the intervals and print the table",
+
+
+def program_kwargs(args) -> dict:
+    """The keywords of :func:`recoverability_bound` and :func:`lab.kernel_ray` that
+    :func:`add_program_arguments` read (all but the grid's ``intervals``)."""
+    kw = dict(
+        foot=tuple(args.foot),
+        friction=args.friction,
+        torque_limit_Nm=None if args.hip_limit <= 0 else args.hip_limit,
+        hip_locked=args.hip_locked,
+        horizon_s=args.horizon,
+        degree=args.degree,
     )
-    p.set_defaults(func=_cli)
+    if args.hip_range is not None:
+        kw["joint_range_rad"] = [None, (-args.hip_range, args.hip_range)]
+    return kw

@@ -5,10 +5,9 @@ from __future__ import annotations
 
 import math
 
-from lab.analysis.bound import DEFAULT_DEGREE, DEFAULT_HORIZON_S, DEFAULT_INTERVALS
 from lab.analysis.kernel import SLICES, kernel_ray, slice_direction
-from lab.core.models import MODEL_ALIASES, make_model, parse_model
-from lab.core.params import HIP_TORQUE_LIMIT_NM
+from lab.cli.bound import add_program_arguments, program_kwargs
+from lab.core.models import make_model, parse_model
 
 
 def bench_neighbours(model, slice_name: str, rays: int, count: int, **kw) -> list[str]:
@@ -44,18 +43,7 @@ def _cli(args) -> int:
         direction = args.direction
     else:
         direction = slice_direction(model, args.slice, math.radians(args.angle), tuple(args.foot))
-    limit = None if args.hip_limit <= 0 else args.hip_limit
-    res = kernel_ray(
-        model,
-        direction,
-        foot=tuple(args.foot),
-        friction=args.friction,
-        torque_limit_Nm=limit,
-        hip_locked=args.hip_locked,
-        horizon_s=args.horizon,
-        intervals=args.intervals,
-        degree=args.degree,
-    )
+    res = kernel_ray(model, direction, intervals=args.intervals, **program_kwargs(args))
     print(res.summary())
     print(f"{res.scale:.6g}")
     return 0 if res.success else 1
@@ -71,12 +59,7 @@ def add_cli(subparsers) -> None:
             "start state s * direction recoverable. The last line printed is s."
         ),
     )
-    p.add_argument(
-        "--model",
-        default="fig4",
-        metavar="SPEC",
-        help=f"{', '.join(MODEL_ALIASES)} (default fig4), or BUILDER[:k=v,...]",
-    )
+    add_program_arguments(p)
     p.add_argument(
         "--slice",
         default="push",
@@ -98,26 +81,6 @@ def add_cli(subparsers) -> None:
         metavar="X",
         help="a direction [q; v] in the state space instead of --slice/--angle",
     )
-    p.add_argument("--friction", type=float, default=None, metavar="MU")
-    p.add_argument(
-        "--foot",
-        type=float,
-        nargs=2,
-        default=(-0.1, 0.1),
-        metavar=("LO", "HI"),
-        help="foot extent [m] about the ankle (default -0.1 0.1)",
-    )
-    p.add_argument(
-        "--hip-limit",
-        type=float,
-        default=HIP_TORQUE_LIMIT_NM,
-        metavar="NM",
-        help=f"hip torque limit [N m] (default {HIP_TORQUE_LIMIT_NM:g}; <= 0: none)",
-    )
-    p.add_argument("--hip-locked", action="store_true", help="weld the hip at zero")
-    p.add_argument("--horizon", type=float, default=DEFAULT_HORIZON_S, metavar="S")
-    p.add_argument("--intervals", type=int, default=DEFAULT_INTERVALS, metavar="N")
-    p.add_argument("--degree", type=int, default=DEFAULT_DEGREE, metavar="P")
     p.add_argument(
         "--bench",
         type=int,
