@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 from lab.engine import study as S
@@ -58,21 +59,37 @@ def dist_desc(study: S.Study, link=None, at_frac=None, **magnitude) -> dict:
     }
 
 
-def grid_disturbances(study: S.Study) -> list[dict]:
-    """Every grid case: each push point, each direction, each magnitude."""
+def iter_grid_disturbances(study: S.Study) -> Iterator[dict]:
+    """Every grid case, one at a time: each push point, each direction, each
+    magnitude (a long grid is drawn as it runs, never held as a list)."""
     d = study.disturbance
-    out = []
     for link, at in d.where():
         for sign in d.directions:
             if d.kind == "impulse":
-                out += [dist_desc(study, link, at, impulse_Ns=sign * x) for x in d.impulse_Ns]
+                for x in d.impulse_Ns:
+                    yield dist_desc(study, link, at, impulse_Ns=sign * x)
             else:
-                out += [
-                    dist_desc(study, link, at, force_N=sign * f, duration_s=t)
-                    for f in d.force_N
-                    for t in d.duration_s
-                ]
-    return out
+                for f in d.force_N:
+                    for t in d.duration_s:
+                        yield dist_desc(study, link, at, force_N=sign * f, duration_s=t)
+
+
+def grid_size(study: S.Study) -> int:
+    """How many cases :func:`iter_grid_disturbances` yields."""
+    d = study.disturbance
+    per_sign = len(d.impulse_Ns) if d.kind == "impulse" else len(d.force_N) * len(d.duration_s)
+    return len(list(d.where())) * len(d.directions) * per_sign
+
+
+def grid_disturbances(study: S.Study) -> list[dict]:
+    """Every grid case: each push point, each direction, each magnitude."""
+    return list(iter_grid_disturbances(study))
+
+
+def grid_descs(base: dict, study: S.Study) -> Iterator[dict]:
+    """The case descriptions of a grid, ``base`` with each grid disturbance."""
+    for dist in iter_grid_disturbances(study):
+        yield {**base, "disturbance": dist}
 
 
 def bound_available() -> tuple[bool, str]:
@@ -103,10 +120,14 @@ def bound_desc(study: S.Study, fingerprint: str) -> dict:
 
 @dataclass
 class StudyRun:
-    """The driver's bookkeeping for one study."""
+    """The driver's bookkeeping for one study: nothing per grid case.  A grid is
+    kept as its (static columns, base description) per controller and imperfection;
+    its cases are regenerated from the plan (:func:`grid_descs`) when they are
+    submitted and again when the table reads them from the store."""
 
     study: S.Study
-    rows: list[dict] = field(default_factory=list)  # one per (controller, variant, disturbance)
+    rows: list[dict] = field(default_factory=list)  # a search's or a Python study's
+    grids: list[tuple[dict, dict]] = field(default_factory=list)  # (static, base) per grid
     searches: list[tuple[S.ControllerSpec, Search, dict]] = field(default_factory=list)
     bound: dict | None = None
     notes: list[str] = field(default_factory=list)

@@ -18,7 +18,7 @@ import contextlib
 import heapq
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +36,8 @@ from lab.engine.plan import (
     bound_available,
     bound_desc,
     dist_desc,
-    grid_disturbances,
+    grid_descs,
+    grid_size,
 )
 from lab.engine.search import Search
 from lab.engine.store import Store, case_key
@@ -56,33 +57,53 @@ class RunStats:
     store: str = ""
 
 
+@dataclass
+class _Source:
+    """Cases drawn one at a time as they are submitted (a grid), none with a callback:
+    their results are read back from the store by the table."""
+
+    descs: Iterator[dict]
+    study: str
+    role: str
+    c: S.ControllerSpec | None
+
+
 class _Driver:
     """Submits cases in priority order, at most ``window`` at a time (None: all at
     once), so that a bisection step on the critical path does not wait behind a queue
-    of coarse probes.  The order changes when a case runs, never its result."""
+    of coarse probes.  The order changes when a case runs, never its result.
+
+    Its memory is bounded by the window, not by the number of cases: a result is
+    stored as it arrives and then dropped (its trajectory with it); a callback gets the
+    record read back from the store; a grid is a lazy :class:`_Source`; per case it
+    keeps only a 64-bit digest of the keys answered, to count stored cases once."""
 
     def __init__(self, executor: cf.Executor, store: Store, progress, window: int | None):
         self.ex, self.store, self.bar, self.window = executor, store, progress, window
-        self.queue: list[tuple[tuple, int, str]] = []
+        self.queue: list[tuple[tuple, int, str | _Source]] = []
         self.seq = 0
         self.inflight: dict[str, cf.Future] = {}
-        self.descs: dict[str, dict] = {}
-        self.waiters: dict[str, list[Callable[[dict], None]]] = {}
+        self.descs: dict[str, dict] = {}  # of the cases queued or in flight only
+        self.waiters: dict[str, list[Callable[[dict], None] | None]] = {}
         self.ready: deque = deque()
-        self.known: dict[str, dict] = {}
+        self.answered: set[int] = set()  # digests of the keys computed or read this run
         self.stats = RunStats()
+
+    def _first_answer(self, key: str) -> bool:
+        """True the first time ``key`` is answered in this run."""
+        digest = int(key[:16], 16)  # 64 bits of a SHA-256: a collision only miscounts
+        if digest in self.answered:
+            return False
+        self.answered.add(digest)
+        return True
 
     def request(
         self, desc, cb, study: str, role: str, c: S.ControllerSpec | None, priority=()
     ) -> None:
-        key = case_key(desc)
-        self.store.link(study, key, role, c.name if c else "", c.variant if c else "")
-        rec = self.known.get(key) or self.store.get(key)
-        if rec is not None:
-            if key not in self.known:
-                self.stats.from_store += 1
-            self.known[key] = rec
-            self.ready.append((cb, rec))
+        """Ask for the case ``desc``; ``cb(record)`` is called with its stored record
+        (``cb`` None: nobody waits for it, the table reads it from the store)."""
+        key = self._link(desc, study, role, c)
+        if self._answer_stored(key, cb):
             return
         if key not in self.waiters:
             self.descs[key] = desc
@@ -90,10 +111,55 @@ class _Driver:
             heapq.heappush(self.queue, (tuple(priority), self.seq, key))
         self.waiters.setdefault(key, []).append(cb)
 
+    def request_all(
+        self, descs: Iterable[dict], study: str, role: str, c: S.ControllerSpec | None, priority=()
+    ) -> None:
+        """Ask for every case of ``descs``, drawn lazily when they are submitted, with
+        no callback (as :meth:`request` with ``cb`` None, in this order)."""
+        self.seq += 1
+        heapq.heappush(
+            self.queue, (tuple(priority), self.seq, _Source(iter(descs), study, role, c))
+        )
+
+    def _link(self, desc, study, role, c) -> str:
+        key = case_key(desc)
+        self.store.link(study, key, role, c.name if c else "", c.variant if c else "")
+        return key
+
+    def _answer_stored(self, key: str, cb) -> bool:
+        if cb is None:
+            if not self.store.has(key):
+                return False
+            if self._first_answer(key):
+                self.stats.from_store += 1
+            self.bar.update(1)
+            return True
+        rec = self.store.get(key)
+        if rec is None:
+            return False
+        if self._first_answer(key):
+            self.stats.from_store += 1
+        self.ready.append((cb, rec))
+        return True
+
     def _fill(self) -> None:
         while self.queue and (self.window is None or len(self.inflight) < self.window):
-            _, _, key = heapq.heappop(self.queue)
-            self.inflight[key] = self.ex.submit(run_case, self.descs[key])
+            _, _, item = self.queue[0]
+            if isinstance(item, str):
+                heapq.heappop(self.queue)
+                self.inflight[item] = self.ex.submit(run_case, self.descs[item])
+                continue
+            desc = next(item.descs, None)
+            if desc is None:
+                heapq.heappop(self.queue)
+                continue
+            key = self._link(desc, item.study, item.role, item.c)
+            if self._answer_stored(key, None):
+                continue
+            if key not in self.waiters:  # not already queued or in flight: submit now
+                self.descs[key] = desc
+                self.inflight[key] = self.ex.submit(run_case, desc)
+            self.waiters.setdefault(key, []).append(None)
 
     def run(self) -> None:
         while True:
@@ -104,6 +170,8 @@ class _Driver:
             self.store.commit()
             self._fill()
             if not self.inflight:
+                if self.ready:  # answered from the store while filling
+                    continue
                 return
             done, _ = cf.wait(list(self.inflight.values()), return_when=cf.FIRST_COMPLETED)
             by_future = {f: k for k, f in self.inflight.items()}
@@ -111,6 +179,7 @@ class _Driver:
                 key = by_future[fut]
                 del self.inflight[key]
                 self._finish(key, fut)
+            del done, by_future
 
     def _finish(self, key: str, fut: cf.Future) -> None:
         desc = self.descs.pop(key)
@@ -135,11 +204,16 @@ class _Driver:
         self.stats.computed += 1
         if rec["status"] != "ok":
             self.stats.errors += 1
+        self._first_answer(key)
+        del rec, desc  # the result (and its trajectory) lives in the store only
+        waiters = self.waiters.pop(key, [])
         # Decode what was stored, so a fresh result equals a resumed one bit for bit.
-        rec = self.store.get(key)
-        self.known[key] = rec
-        for cb in self.waiters.pop(key, []):
-            self.ready.append((cb, rec))
+        rec = self.store.get(key) if any(cb is not None for cb in waiters) else None
+        for cb in waiters:
+            if cb is None:
+                self.bar.update(1)
+            else:
+                self.ready.append((cb, rec))
 
 
 def plan_and_run(
@@ -175,7 +249,7 @@ def plan_and_run(
             estimate += 1
             continue
         estimate += len(st.controllers) * max(1, len(st.imperfections)) * (
-            len(grid_disturbances(st)) if st.search is None else Search(st.search).estimate()
+            grid_size(st) if st.search is None else Search(st.search).estimate()
         ) + int(st.bound.enabled and has_bound)
     tqdm.monitor_interval = 0  # no monitor thread: worker processes may be forked later
     bar = tqdm(total=estimate, disable=not progress, unit="case", desc="cases", leave=True)
@@ -211,19 +285,8 @@ def plan_and_run(
             static = static_columns(st, c, paper, imp)
             rank = 1 if kinds[(st.name, c.name, c.variant)] == "sampled" else 2
             if st.search is None:
-                for dist in grid_disturbances(st):
-                    magnitude = ("impulse_Ns", "force_N", "duration_s")
-                    row = {**static, **{k: v for k, v in dist.items() if k in magnitude}}
-                    row["push_link"], row["push_at_frac"] = dist["link"], dist["at_frac"]
-                    row["_rec"] = None
-                    r.rows.append(row)
-
-                    def on_trial(rec, row=row):
-                        row["_rec"] = rec
-
-                    drv.request(
-                        {**base, "disturbance": dist}, on_trial, st.name, "trial", c, (rank, 1)
-                    )
+                r.grids.append((static, base))
+                drv.request_all(grid_descs(base, st), st.name, "trial", c, (rank, 1))
             else:
                 search = Search(st.search)
                 row = {**static, "_search": search, "_recs": {}, "_asked": set()}
@@ -243,7 +306,9 @@ def plan_and_run(
     tables = {}
     for r in runs:
         st = r.study
-        tables[st.name] = P.table(st, r.rows[0]["_rec"]) if st.kind == "python" else study_table(r)
+        tables[st.name] = (
+            P.table(st, r.rows[0]["_rec"]) if st.kind == "python" else study_table(r, store)
+        )
     drv.stats.wall_s = time.perf_counter() - t0
     drv.stats.store = str(store.path)
     return tables, drv.stats

@@ -224,6 +224,10 @@ class Store:
             "has_trajectory": bool(has_traj),
         }
 
+    def has(self, key: str) -> bool:
+        """Whether ``key`` is stored (its record not read)."""
+        return self.con.execute("SELECT 1 FROM cases WHERE key = ?", (key,)).fetchone() is not None
+
     @_writes
     def put(self, record: dict, description: dict) -> None:
         """Store one finished case and commit."""

@@ -3,14 +3,21 @@ controller, disturbance, model variant), unit-suffixed columns."""
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections.abc import Callable, Iterator
 
 import pandas as pd
 
 from lab.core.paper import paper_max_impulse
 from lab.engine import study as S
-from lab.engine.plan import StudyRun, model_label
+from lab.engine.plan import StudyRun, iter_grid_disturbances, model_label
 from lab.engine.search import Search
+from lab.engine.store import Store, case_key
+
+# Rows turned into a frame at a time: the table never holds more than this many rows
+# as dicts (a long sweep's rows, all at once, would be ~2.5 kB each).
+TABLE_CHUNK = 1000
 
 # Measured wall times reported by sampled controllers, and what follows from them
 # (overruns of the latency's budget, real time kept): they differ from run to run,
@@ -64,7 +71,10 @@ def _metric_columns(rec: dict | None, timing: bool = True) -> dict:
     return {**res, "error": ""}
 
 
-def study_table(r: StudyRun) -> pd.DataFrame:
+def study_table(r: StudyRun, store: Store | None = None, chunk: int = TABLE_CHUNK) -> pd.DataFrame:
+    """The table of ``r``: a search's rows from its records, a grid's rows from the
+    results in ``store`` (its cases regenerated from the plan, read ``chunk`` rows at
+    a time, so a long grid is never held whole as records or dicts)."""
     st = r.study
     bound_Ns = math.nan
     if r.bound is not None and r.bound.get("status") == "ok":
@@ -79,58 +89,123 @@ def study_table(r: StudyRun) -> pd.DataFrame:
     elif r.bound is not None and r.bound.get("status") == "error":
         first = (r.bound.get("error") or "").splitlines()[0]
         r.notes.append(f"bound_Ns is NaN: lab.recoverability_bound failed: {first}")
-    records = []
-    for row in r.rows:
-        value, note = row["_paper"]
-        out = {k: v for k, v in row.items() if not k.startswith("_")}
-        if st.search is not None:
-            search: Search = row["_search"]
-            out.update(search.summary())
-            at_max = row["_recs"].get(search.lo) if search.lo is not None else None
-            at_fail = row["_recs"].get(search.hi) if search.hi is not None else None
-            fail_metrics = _metric_columns(at_fail)
-            out["first_failure"] = fail_metrics.get("failure", "")
-            out["first_failure_time_s"] = fail_metrics.get("failure_time_s", math.nan)
-            out["first_failure_detail"] = fail_metrics.get("failure_detail", "")
-            errs = [e.splitlines()[0] for e in search.errors.values()]
-            out["error"] = errs[0] if errs else ""
-            out["paper_max_impulse_Ns"] = value
-            out["paper_note"] = note
-            out["diff_from_paper_Ns"] = out["max_impulse_Ns"] - value
-            out["bound_Ns"] = bound_Ns
-            out["fraction_of_bound"] = out["max_impulse_Ns"] / bound_Ns
-            m = _metric_columns(at_max, st.timing is not None)
-            if st.timing is not None:
-                out["latency"] = _latency_label(st.timing.latency)
-            for drop in ("survived", "failure", "failure_time_s", "failure_detail", "error"):
-                m.pop(drop, None)
-            out.update(m)
-            out["case_key"] = at_max["key"] if at_max else ""
-        else:
-            rec = row["_rec"]
-            out.update(
-                {
-                    "impulse_Ns": out.get("impulse_Ns", math.nan)
-                    if st.disturbance.kind == "impulse"
-                    else out["force_N"] * out["duration_s"],
-                }
-            )
-            out.update(_metric_columns(rec, st.timing is not None))
-            if st.timing is not None:
-                out["latency"] = _latency_label(st.timing.latency)
-            out["paper_max_impulse_Ns"] = value
-            out["paper_note"] = note
-            out["bound_Ns"] = bound_Ns
-            out["fraction_of_bound"] = out["impulse_Ns"] / bound_Ns
-            out["case_key"] = rec["key"] if rec else ""
-            if rec is not None and rec["status"] != "ok":
-                r.errors += 1
-        records.append(out)
-    df = pd.DataFrame.from_records(records)
+    if st.search is not None:
+        df = pd.DataFrame.from_records([_search_row(st, row, bound_Ns) for row in r.rows])
+    else:
+        if r.grids and store is None:
+            raise ValueError("study_table: store = None, but a grid's rows are read from the store")
+        errors = [0]
+
+        def records() -> Iterator[dict]:
+            errors[0] = 0
+            for row, rec in _grid_rows(r, store):
+                if rec is not None and rec["status"] != "ok":
+                    errors[0] += 1
+                yield _grid_row(st, row, rec, bound_Ns)
+
+        df = records_frame(records, chunk)
+        r.errors += errors[0]
     df = df[_column_order(df.columns)]
     df.attrs["notes"] = list(r.notes)
     df.attrs["study"] = st.name
     return df
+
+
+def _grid_rows(r: StudyRun, store: Store) -> Iterator[tuple[dict, dict | None]]:
+    """(row, stored record) of every grid case, in the plan's order."""
+    magnitude = ("impulse_Ns", "force_N", "duration_s")
+    for static, base in r.grids:
+        for dist in iter_grid_disturbances(r.study):
+            row = {**static, **{k: v for k, v in dist.items() if k in magnitude}}
+            row["push_link"], row["push_at_frac"] = dist["link"], dist["at_frac"]
+            yield row, store.get(case_key({**base, "disturbance": dist}))
+
+
+def _search_row(st: S.Study, row: dict, bound_Ns: float) -> dict:
+    value, note = row["_paper"]
+    out = {k: v for k, v in row.items() if not k.startswith("_")}
+    search: Search = row["_search"]
+    out.update(search.summary())
+    at_max = row["_recs"].get(search.lo) if search.lo is not None else None
+    at_fail = row["_recs"].get(search.hi) if search.hi is not None else None
+    fail_metrics = _metric_columns(at_fail)
+    out["first_failure"] = fail_metrics.get("failure", "")
+    out["first_failure_time_s"] = fail_metrics.get("failure_time_s", math.nan)
+    out["first_failure_detail"] = fail_metrics.get("failure_detail", "")
+    errs = [e.splitlines()[0] for e in search.errors.values()]
+    out["error"] = errs[0] if errs else ""
+    out["paper_max_impulse_Ns"] = value
+    out["paper_note"] = note
+    out["diff_from_paper_Ns"] = out["max_impulse_Ns"] - value
+    out["bound_Ns"] = bound_Ns
+    out["fraction_of_bound"] = out["max_impulse_Ns"] / bound_Ns
+    m = _metric_columns(at_max, st.timing is not None)
+    if st.timing is not None:
+        out["latency"] = _latency_label(st.timing.latency)
+    for drop in ("survived", "failure", "failure_time_s", "failure_detail", "error"):
+        m.pop(drop, None)
+    out.update(m)
+    out["case_key"] = at_max["key"] if at_max else ""
+    return out
+
+
+def _grid_row(st: S.Study, row: dict, rec: dict | None, bound_Ns: float) -> dict:
+    value, note = row["_paper"]
+    out = {k: v for k, v in row.items() if not k.startswith("_")}
+    out.update(
+        {
+            "impulse_Ns": out.get("impulse_Ns", math.nan)
+            if st.disturbance.kind == "impulse"
+            else out["force_N"] * out["duration_s"],
+        }
+    )
+    out.update(_metric_columns(rec, st.timing is not None))
+    if st.timing is not None:
+        out["latency"] = _latency_label(st.timing.latency)
+    out["paper_max_impulse_Ns"] = value
+    out["paper_note"] = note
+    out["bound_Ns"] = bound_Ns
+    out["fraction_of_bound"] = out["impulse_Ns"] / bound_Ns
+    out["case_key"] = rec["key"] if rec else ""
+    return out
+
+
+def records_frame(records: Callable[[], Iterator[dict]], chunk: int = TABLE_CHUNK) -> pd.DataFrame:
+    """``pd.DataFrame.from_records(list(records()))``, the same frame bit for bit, built
+    ``chunk`` records at a time so that the records are never all held as dicts.
+
+    pandas infers each column's dtype from that column's values alone (the records'
+    missing keys are NaN).  Where every chunk has a column with one and the same
+    dtype, their concatenation is the whole column's inference; where they differ (a
+    column all None in one chunk, absent from another) that column alone is inferred
+    again from all its values: a second call of ``records()``, one column kept."""
+    frames = []
+    it = records()
+    while part := list(itertools.islice(it, chunk)):
+        frames.append(pd.DataFrame.from_records(part))
+        del part
+    if len(frames) <= 1:
+        return frames[0] if frames else pd.DataFrame.from_records([])
+    columns = list(dict.fromkeys(c for f in frames for c in f.columns))
+    redo = {
+        c
+        for c in columns
+        if not all(c in f.columns and f[c].dtype == frames[0][c].dtype for f in frames)
+    }
+    parts: dict[str, pd.Series] = {}
+    for c in columns:
+        if c in redo:
+            continue
+        parts[c] = pd.concat([f[c] for f in frames], ignore_index=True)
+    del frames
+    if redo:
+        again = pd.DataFrame.from_records(
+            [{c: v for c, v in rec.items() if c in redo} for rec in records()]
+        )
+        for c in redo:
+            parts[c] = again[c]
+        del again
+    return pd.DataFrame({c: parts.pop(c) for c in columns})
 
 
 def _latency_label(latency) -> str:
