@@ -1,7 +1,9 @@
 """Peak memory of the driver over a long sweep: 1,000 against 10,000 trials.
 
 The driver (:mod:`lab.engine.runner`) is what must stay bounded: it stores each
-result as it arrives and keeps no trajectory.  To measure the driver alone, each case
+result as it arrives and keeps nothing per case (no trajectory, record or
+description; the table is read back from the store in chunks), so the two peaks
+differ by the table the run returns.  To measure the driver alone, each case
 is answered by a canned record (one real trial of the study, run once, with its
 compressed trajectory) instead of a simulation; everything else is the real path:
 planning, the store (one commit per case, trajectories written as blobs), the table.

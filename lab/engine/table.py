@@ -71,7 +71,7 @@ def _metric_columns(rec: dict | None, timing: bool = True) -> dict:
     return {**res, "error": ""}
 
 
-def study_table(r: StudyRun, store: Store | None = None, chunk: int = TABLE_CHUNK) -> pd.DataFrame:
+def study_table(r: StudyRun, store: Store | None = None, chunk: int | None = None) -> pd.DataFrame:
     """The table of ``r``: a search's rows from its records, a grid's rows from the
     results in ``store`` (its cases regenerated from the plan, read ``chunk`` rows at
     a time, so a long grid is never held whole as records or dicts)."""
@@ -103,9 +103,11 @@ def study_table(r: StudyRun, store: Store | None = None, chunk: int = TABLE_CHUN
                     errors[0] += 1
                 yield _grid_row(st, row, rec, bound_Ns)
 
-        df = records_frame(records, chunk)
+        df = records_frame(records, chunk or TABLE_CHUNK, order=_column_order)
         r.errors += errors[0]
-    df = df[_column_order(df.columns)]
+    order = _column_order(df.columns)
+    if list(df.columns) != order:  # a grid's frame is in order already
+        df = df[order]
     df.attrs["notes"] = list(r.notes)
     df.attrs["study"] = st.name
     return df
@@ -170,23 +172,43 @@ def _grid_row(st: S.Study, row: dict, rec: dict | None, bound_Ns: float) -> dict
     return out
 
 
-def records_frame(records: Callable[[], Iterator[dict]], chunk: int = TABLE_CHUNK) -> pd.DataFrame:
-    """``pd.DataFrame.from_records(list(records()))``, the same frame bit for bit, built
-    ``chunk`` records at a time so that the records are never all held as dicts.
+def records_frame(
+    records: Callable[[], Iterator[dict]],
+    chunk: int = TABLE_CHUNK,
+    order: Callable[[list[str]], list[str]] | None = None,
+) -> pd.DataFrame:
+    """``pd.DataFrame.from_records(list(records()))`` (its columns then put in
+    ``order(columns)``), the same frame bit for bit, built ``chunk`` records at a time
+    so that the records are never all held as dicts.
 
     pandas infers each column's dtype from that column's values alone (the records'
-    missing keys are NaN).  Where every chunk has a column with one and the same
-    dtype, their concatenation is the whole column's inference; where they differ (a
-    column all None in one chunk, absent from another) that column alone is inferred
-    again from all its values: a second call of ``records()``, one column kept."""
-    frames = []
+    missing keys are NaN).  Where every chunk has the same columns with the same
+    dtypes, their concatenation is the whole frame (peak: the chunks' frames and the
+    result, twice the table).  Otherwise each column is concatenated alone, and a
+    column whose dtype differs between chunks (all None in one, absent from another)
+    is inferred again from all its values: a second call of ``records()``, one
+    column kept."""
+    frames, raw = [], []
     it = records()
     while part := list(itertools.islice(it, chunk)):
-        frames.append(pd.DataFrame.from_records(part))
+        # A copy: the frame's string columns are views of the 2-D object array that
+        # from_records fills, which keeps every value of the chunk alive (~1 kB a row).
+        f = pd.DataFrame.from_records(part).copy(deep=True)
         del part
-    if len(frames) <= 1:
-        return frames[0] if frames else pd.DataFrame.from_records([])
-    columns = list(dict.fromkeys(c for f in frames for c in f.columns))
+        raw.append(list(f.columns))
+        frames.append(f if order is None else f[order(list(f.columns))])
+    if not frames:
+        return pd.DataFrame.from_records([])
+    first = frames[0]
+    if all(
+        list(f.columns) == list(first.columns) and f.dtypes.equals(first.dtypes) for f in frames
+    ):
+        if len(frames) == 1:
+            return first
+        del first
+        return pd.concat(_drain(frames), ignore_index=True)
+    del first
+    columns = list(dict.fromkeys(c for cols in raw for c in cols))
     redo = {
         c
         for c in columns
@@ -194,9 +216,8 @@ def records_frame(records: Callable[[], Iterator[dict]], chunk: int = TABLE_CHUN
     }
     parts: dict[str, pd.Series] = {}
     for c in columns:
-        if c in redo:
-            continue
-        parts[c] = pd.concat([f[c] for f in frames], ignore_index=True)
+        if c not in redo:
+            parts[c] = pd.concat([f[c] for f in frames], ignore_index=True)
     del frames
     if redo:
         again = pd.DataFrame.from_records(
@@ -205,7 +226,14 @@ def records_frame(records: Callable[[], Iterator[dict]], chunk: int = TABLE_CHUN
         for c in redo:
             parts[c] = again[c]
         del again
-    return pd.DataFrame({c: parts.pop(c) for c in columns})
+    df = pd.DataFrame({c: parts.pop(c) for c in columns})
+    return df if order is None else df[order(columns)]
+
+
+def _drain(frames: list) -> Iterator:
+    """The frames of ``frames``, emptying the list (so that the caller holds none)."""
+    while frames:
+        yield frames.pop(0)
 
 
 def _latency_label(latency) -> str:
