@@ -131,3 +131,17 @@ def test_records_frame_puts_the_columns_in_order(chunk):
 
 def test_records_frame_of_no_records_is_an_empty_frame():
     assert T.records_frame(lambda: iter([]), 5).empty
+
+
+def test_two_studies_sharing_a_grid_compute_and_count_each_case_once(tmp_path, record):
+    """The driver keeps no record per case, only a digest of each key answered: a case
+    asked by two studies runs once, and a resumed run counts it once from the store."""
+    a = _study(tmp_path, 100)
+    path = tmp_path / "twin.toml"
+    path.write_text(STUDY.format(stop=0.099).replace('name = "memory"', 'name = "twin"'))
+    b = S.load(path)
+    tables, s1 = run_studies([a, b], out=tmp_path, executor=Canned(record), window=4)
+    _, s2 = run_studies([a, b], out=tmp_path, executor=Canned(record), window=4)
+    assert (s1.computed, s1.from_store) == (100, 0)
+    assert (s2.computed, s2.from_store) == (0, 100)
+    assert list(tables["memory"]["case_key"]) == list(tables["twin"]["case_key"])
