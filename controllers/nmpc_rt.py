@@ -240,6 +240,38 @@ def _compiled(model) -> dict:
     return out
 
 
+def _clamp_function(model, hold_steps: int) -> ca.Function:
+    """``clamp(x, tau, lo, hi, lim, dt) -> u``: :meth:`RealTimeNMPC.clamp` in one compiled
+    call (the hip clipped to ``lim``, the ankle into the Eq. (5) range of the foot
+    ``(lo, hi)`` at ``x`` and at the state ``hold_steps`` RK4 steps of ``dt`` ahead),
+    cached per model and step count."""
+    fns = _compiled(model)
+    key = ("clamp", int(hold_steps))
+    if key in fns:
+        return fns[key]
+    n, nx = model.nq, model.nx
+    x, tau = ca.SX.sym("x", nx), ca.SX.sym("tau", n)
+    lo_f, hi_f, lim, dt = (ca.SX.sym(name) for name in ("lo", "hi", "lim", "dt"))
+    hip = ca.fmin(ca.fmax(tau[1:], -lim), lim)
+    lo1, hi1 = model.fn.ankle_range(x[:n], x[n:], ca.vertcat(tau[0], hip), lo_f, hi_f)
+    u0 = ca.fmin(ca.fmax(tau[0], lo1), hi1)
+    u = ca.vertcat(u0, hip)
+    xn = x
+    for _ in range(int(hold_steps)):
+        xn = _rk4_step(model, xn, u, dt)
+    lo2, hi2 = model.fn.ankle_range(xn[:n], xn[n:], u, lo_f, hi_f)
+    lo, hi = ca.fmax(lo1, lo2), ca.fmin(hi1, hi2)
+    u0 = ca.if_else(lo <= hi, ca.fmin(ca.fmax(u0, lo), hi), u0)
+    fns[key] = compile_function(
+        f"nmpc_rt_clamp{int(hold_steps)}",
+        [x, tau, lo_f, hi_f, lim, dt],
+        [ca.vertcat(u0, hip)],
+        ["x", "tau", "lo", "hi", "lim", "dt"],
+        ["u"],
+    )
+    return fns[key]
+
+
 def stage_functions(model, h, steps):
     """``stages(X, U, p) -> (Y, J)``: every interval's ``y = [x_next; rows]`` (columns)
     and its Jacobian block ``dy/d[x_k; u_k]`` (side by side), in one call, for the grid
@@ -389,6 +421,7 @@ class RealTimeNMPC(SampledController):
         self._stages = stage_functions(model, self.h, self.steps)
         self._step = _compiled(model)["step"]
         self._hold_steps = max(1, int(math.ceil(self.period_s / self.max_step_s - 1e-9)))
+        self._clamp = _clamp_function(model, self._hold_steps)
         self._p = np.array(
             [
                 lo + self.foot_margin_m,
@@ -630,7 +663,15 @@ class RealTimeNMPC(SampledController):
 
     def clamp(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """The applied torque: hip clipped, ankle in the exact Eq. (5) range at ``x`` and
-        at the state one hold ahead."""
+        at the state one hold ahead (one compiled call; :meth:`clamp_reference` is the
+        same in Python)."""
+        lo_f, hi_f = self.foot_m[0] + self.clamp_margin_m, self.foot_m[1] - self.clamp_margin_m
+        dt = self.period_s / self._hold_steps
+        u = self._clamp(x, tau, lo_f, hi_f, self.torque_limit_Nm, dt)
+        return np.asarray(u).ravel()
+
+    def clamp_reference(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """:meth:`clamp` step by step in Python (the compiled one's oracle in the tests)."""
         n = self._n
         lim = self.torque_limit_Nm
         u = np.array(tau, dtype=float)

@@ -206,6 +206,28 @@ def test_applied_cop_in_the_foot(model):
     assert traj.monitor["cop_min"].min() >= lo - 1e-4
 
 
+def test_compiled_clamp_matches_python(model, ctrl):
+    """The one-call compiled clamp is the step-by-step Python one, and where the range
+    is not empty its ankle torque puts the CoP (the model's own Eq. (5) ``cop``) in the
+    shrunk foot at the sample instant."""
+    rng = np.random.default_rng(7)
+    lo, hi = ctrl.foot_m[0] + ctrl.clamp_margin_m, ctrl.foot_m[1] - ctrl.clamp_margin_m
+    n_inside = 0
+    for _ in range(300):
+        x = rng.normal(0.0, [0.1, 0.3, 0.5, 1.0])
+        tau = rng.normal(0.0, [60.0, 200.0])
+        u = ctrl.clamp(x, tau)
+        # the same arithmetic in the same order: equal to rounding (measured: bit for bit)
+        np.testing.assert_allclose(u, ctrl.clamp_reference(x, tau), rtol=0, atol=1e-9)
+        assert abs(u[1]) <= ctrl.torque_limit_Nm
+        a_lo, a_hi = (float(v) for v in model.fn.ankle_range(x[:2], x[2:], u, lo, hi))
+        if a_lo <= a_hi:
+            n_inside += 1
+            cop = float(model.fn.cop(x[:2], x[2:], u))
+            assert lo - 1e-9 <= cop <= hi + 1e-9  # 1e-9 m: rounding of the ratio
+    assert n_inside > 100  # the check above was exercised
+
+
 def test_qp_failure_falls_back(model):
     """A QP that fails (here: one HPIPM iteration allowed) never raises; the sample
     applies the shifted previous plan and says so."""
