@@ -99,6 +99,20 @@ COST_SCALE = 1e-6  # the cost's weights (Q ~ 1e6, R ~ 1e2 per (N m)^2) brought t
 # a QP step is accepted if it meets its linearised rows and bounds to this (scaled
 # units: HPIPM's steps meet them to ~1e-8, OSQP's to ~1e-5 at its default tolerances)
 QP_FEASIBILITY_TOL = 1e-4
+# HPIPM's exit tolerances (stationarity, equalities, inequalities, complementarity;
+# scaled units) and initial barrier parameter.  Its "speed" mode asks 1e-6 / 1e-8,
+# digits the step check (QP_FEASIBILITY_TOL) and the next sample's relinearisation do
+# not use; a larger mu0 suits these QPs, whose step starts at 0 with every row active
+# or far.  Measured on the 400 QPs of the first second of a 24.9 N s push with a
+# one-period delay: 5870 -> 4489 iterations, the most in one QP 44 -> 19, the steps
+# within 3e-4 (scaled) of the defaults' (docs/controllers/nmpc_rt.md).
+HPIPM_OPTIONS = {
+    "res_g_max": 1e-5,
+    "res_b_max": 1e-6,
+    "res_d_max": 1e-6,
+    "res_m_max": 1e-6,
+    "mu0": 100.0,
+}
 
 
 def graded_grid(period_s: float, horizon_s: float, intervals: int) -> np.ndarray:
@@ -481,7 +495,8 @@ class RealTimeNMPC(SampledController):
         qp = {"h": self._H.sparsity(), "a": a_sp}
         struct = dict(N=N, nx=[nx] * (N + 1), nu=[nu] * N + [0], ng=[nr] * N + [0])
         if qp_solver == "hpipm":
-            opts = dict(struct, inf=1e3, hpipm={"iter_max": int(qp_max_iter), "mode": "speed"})
+            hp = {"iter_max": int(qp_max_iter), "mode": "speed", **HPIPM_OPTIONS}
+            opts = dict(struct, inf=1e3, hpipm=hp)
         elif qp_solver == "fatrop":
             opts = dict(struct, structure_detection="manual", fatrop={"max_iter": int(qp_max_iter)})
         elif qp_solver == "qrqp":
