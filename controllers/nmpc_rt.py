@@ -43,7 +43,8 @@ limit and the ankle's range are hard.
 * **QP.**  ``casadi.conic`` with ``qp_solver`` ``"hpipm"`` (default; the OCP structure
   N, nx, nu, ng is passed explicitly, ``inf = 1e3``: at HPIPM's default 1e8 every QP
   ran into its iteration limit; mode ``"speed"``: ``"balance"`` and ``"speed_abs"``
-  stall at the exactly-zero QP of upright rest), ``"qrqp"``, ``"osqp"`` or
+  stall at the exactly-zero QP of upright rest; looser exit tolerances and a larger
+  initial barrier, ``HPIPM_OPTIONS``: a quarter fewer iterations), ``"qrqp"``, ``"osqp"`` or
   ``"fatrop"`` (see ``lab.cli.bench.bench_nmpc_rt`` for how they compare; CasADi's fatrop
   interface prints its problem on every solve and its steps were wrong here, though
   it reported success).  A step counts as a success only if the back-end says so and
