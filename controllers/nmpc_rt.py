@@ -147,6 +147,7 @@ def zoh(A, B, h):
 # Compiled once per model (the margins and the grid are inputs), so that controllers
 # differing in their parameters share one JIT compilation.
 _COMPILED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_QP_DATA: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> {constants: fn}
 
 
 def _rk4_step(model, x, tau, dt):
@@ -491,7 +492,16 @@ class RealTimeNMPC(SampledController):
 
         # --- the QP solver ---------------------------------------------------------
         a_sp = self._a_sparsity
-        self._qp_data = self._build_qp_data()
+        # the QP data's compilation (~1.5 s) is shared by the controllers that bake in
+        # the same grid, cost and bounds (a study's cases, a test module's)
+        key = tuple(
+            np.asarray(v).tobytes()
+            for v in (self.h, self.steps, self._p, Hc, gc, lbz, ubz, self._lbg, self._ubg)
+        )
+        by_key = _QP_DATA.setdefault(model, {})
+        if key not in by_key:
+            by_key[key] = self._build_qp_data()
+        self._qp_data = by_key[key]
         self._violation = self._build_violation()
         qp = {"h": self._H.sparsity(), "a": a_sp}
         struct = dict(N=N, nx=[nx] * (N + 1), nu=[nu] * N + [0], ng=[nr] * N + [0])
@@ -610,7 +620,8 @@ class RealTimeNMPC(SampledController):
         lbz, ubz = ca.DM(self._lbz), ca.DM(self._ubz)
         lbx = ca.vertcat(x0 - z[:nx], lbz[nx:] - z[nx:])
         ubx = ca.vertcat(x0 - z[:nx], ubz[nx:] - z[nx:])
-        return ca.Function(
+        # compiled whole (where the lab JITs): ~150 -> ~85 us a call, the same numbers
+        return compile_function(
             "nmpc_rt_qp_data",
             [z, x0],
             [grad, a, ca.DM(self._lbg) - g, ca.DM(self._ubg) - g, lbx, ubx],

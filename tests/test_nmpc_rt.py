@@ -228,6 +228,14 @@ def test_compiled_clamp_matches_python(model, ctrl):
     assert n_inside > 100  # the check above was exercised
 
 
+def test_compiled_qp_data_shared_only_by_equal_controllers(model, ctrl):
+    """The compiled QP data is cached by the constants it bakes in: an equal controller
+    reuses it, one with another margin or grid does not."""
+    assert controllers.make("nmpc_rt", model)._qp_data is ctrl._qp_data
+    for params in ({"foot_margin_m": 2e-3}, {"intervals": 16}, {"terminal_weight": 2.0}):
+        assert controllers.make("nmpc_rt", model, **params)._qp_data is not ctrl._qp_data
+
+
 def test_qp_failure_falls_back(model):
     """A QP that fails (here: one HPIPM iteration allowed) never raises; the sample
     applies the shifted previous plan and says so."""
