@@ -43,7 +43,8 @@ limit and the ankle's range are hard.
 * **QP.**  ``casadi.conic`` with ``qp_solver`` ``"hpipm"`` (default; the OCP structure
   N, nx, nu, ng is passed explicitly, ``inf = 1e3``: at HPIPM's default 1e8 every QP
   ran into its iteration limit; mode ``"speed"``: ``"balance"`` and ``"speed_abs"``
-  stall at the exactly-zero QP of upright rest), ``"qrqp"``, ``"osqp"`` or
+  stall at the exactly-zero QP of upright rest; looser exit tolerances and a larger
+  initial barrier, ``HPIPM_OPTIONS``: a quarter fewer iterations), ``"qrqp"``, ``"osqp"`` or
   ``"fatrop"`` (see ``lab.cli.bench.bench_nmpc_rt`` for how they compare; CasADi's fatrop
   interface prints its problem on every solve and its steps were wrong here, though
   it reported success).  A step counts as a success only if the back-end says so and
@@ -99,6 +100,20 @@ COST_SCALE = 1e-6  # the cost's weights (Q ~ 1e6, R ~ 1e2 per (N m)^2) brought t
 # a QP step is accepted if it meets its linearised rows and bounds to this (scaled
 # units: HPIPM's steps meet them to ~1e-8, OSQP's to ~1e-5 at its default tolerances)
 QP_FEASIBILITY_TOL = 1e-4
+# HPIPM's exit tolerances (stationarity, equalities, inequalities, complementarity;
+# scaled units) and initial barrier parameter.  Its "speed" mode asks 1e-6 / 1e-8,
+# digits the step check (QP_FEASIBILITY_TOL) and the next sample's relinearisation do
+# not use; a larger mu0 suits these QPs, whose step starts at 0 with every row active
+# or far.  Measured on the 400 QPs of the first second of a 24.9 N s push with a
+# one-period delay: 5870 -> 4489 iterations, the most in one QP 44 -> 19, the steps
+# within 3e-4 (scaled) of the defaults' (docs/controllers/nmpc_rt.md).
+HPIPM_OPTIONS = {
+    "res_g_max": 1e-5,
+    "res_b_max": 1e-6,
+    "res_d_max": 1e-6,
+    "res_m_max": 1e-6,
+    "mu0": 100.0,
+}
 
 
 def graded_grid(period_s: float, horizon_s: float, intervals: int) -> np.ndarray:
@@ -132,6 +147,7 @@ def zoh(A, B, h):
 # Compiled once per model (the margins and the grid are inputs), so that controllers
 # differing in their parameters share one JIT compilation.
 _COMPILED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_QP_DATA: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> {constants: fn}
 
 
 def _rk4_step(model, x, tau, dt):
@@ -238,6 +254,38 @@ def _compiled(model) -> dict:
     out = {"step": step, "chain": chain, "rows": rows, "assemble": assemble, "n_rows": nr}
     _COMPILED[model] = out
     return out
+
+
+def _clamp_function(model, hold_steps: int) -> ca.Function:
+    """``clamp(x, tau, lo, hi, lim, dt) -> u``: :meth:`RealTimeNMPC.clamp` in one compiled
+    call (the hip clipped to ``lim``, the ankle into the Eq. (5) range of the foot
+    ``(lo, hi)`` at ``x`` and at the state ``hold_steps`` RK4 steps of ``dt`` ahead),
+    cached per model and step count."""
+    fns = _compiled(model)
+    key = ("clamp", int(hold_steps))
+    if key in fns:
+        return fns[key]
+    n, nx = model.nq, model.nx
+    x, tau = ca.SX.sym("x", nx), ca.SX.sym("tau", n)
+    lo_f, hi_f, lim, dt = (ca.SX.sym(name) for name in ("lo", "hi", "lim", "dt"))
+    hip = ca.fmin(ca.fmax(tau[1:], -lim), lim)
+    lo1, hi1 = model.fn.ankle_range(x[:n], x[n:], ca.vertcat(tau[0], hip), lo_f, hi_f)
+    u0 = ca.fmin(ca.fmax(tau[0], lo1), hi1)
+    u = ca.vertcat(u0, hip)
+    xn = x
+    for _ in range(int(hold_steps)):
+        xn = _rk4_step(model, xn, u, dt)
+    lo2, hi2 = model.fn.ankle_range(xn[:n], xn[n:], u, lo_f, hi_f)
+    lo, hi = ca.fmax(lo1, lo2), ca.fmin(hi1, hi2)
+    u0 = ca.if_else(lo <= hi, ca.fmin(ca.fmax(u0, lo), hi), u0)
+    fns[key] = compile_function(
+        f"nmpc_rt_clamp{int(hold_steps)}",
+        [x, tau, lo_f, hi_f, lim, dt],
+        [ca.vertcat(u0, hip)],
+        ["x", "tau", "lo", "hi", "lim", "dt"],
+        ["u"],
+    )
+    return fns[key]
 
 
 def stage_functions(model, h, steps):
@@ -389,6 +437,7 @@ class RealTimeNMPC(SampledController):
         self._stages = stage_functions(model, self.h, self.steps)
         self._step = _compiled(model)["step"]
         self._hold_steps = max(1, int(math.ceil(self.period_s / self.max_step_s - 1e-9)))
+        self._clamp = _clamp_function(model, self._hold_steps)
         self._p = np.array(
             [
                 lo + self.foot_margin_m,
@@ -443,12 +492,22 @@ class RealTimeNMPC(SampledController):
 
         # --- the QP solver ---------------------------------------------------------
         a_sp = self._a_sparsity
-        self._qp_data = self._build_qp_data()
+        # the QP data's compilation (~1.5 s) is shared by the controllers that bake in
+        # the same grid, cost and bounds (a study's cases, a test module's)
+        key = tuple(
+            np.asarray(v).tobytes()
+            for v in (self.h, self.steps, self._p, Hc, gc, lbz, ubz, self._lbg, self._ubg)
+        )
+        by_key = _QP_DATA.setdefault(model, {})
+        if key not in by_key:
+            by_key[key] = self._build_qp_data()
+        self._qp_data = by_key[key]
         self._violation = self._build_violation()
         qp = {"h": self._H.sparsity(), "a": a_sp}
         struct = dict(N=N, nx=[nx] * (N + 1), nu=[nu] * N + [0], ng=[nr] * N + [0])
         if qp_solver == "hpipm":
-            opts = dict(struct, inf=1e3, hpipm={"iter_max": int(qp_max_iter), "mode": "speed"})
+            hp = {"iter_max": int(qp_max_iter), "mode": "speed", **HPIPM_OPTIONS}
+            opts = dict(struct, inf=1e3, hpipm=hp)
         elif qp_solver == "fatrop":
             opts = dict(struct, structure_detection="manual", fatrop={"max_iter": int(qp_max_iter)})
         elif qp_solver == "qrqp":
@@ -561,7 +620,8 @@ class RealTimeNMPC(SampledController):
         lbz, ubz = ca.DM(self._lbz), ca.DM(self._ubz)
         lbx = ca.vertcat(x0 - z[:nx], lbz[nx:] - z[nx:])
         ubx = ca.vertcat(x0 - z[:nx], ubz[nx:] - z[nx:])
-        return ca.Function(
+        # compiled whole (where the lab JITs): ~150 -> ~85 us a call, the same numbers
+        return compile_function(
             "nmpc_rt_qp_data",
             [z, x0],
             [grad, a, ca.DM(self._lbg) - g, ca.DM(self._ubg) - g, lbx, ubx],
@@ -630,7 +690,15 @@ class RealTimeNMPC(SampledController):
 
     def clamp(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """The applied torque: hip clipped, ankle in the exact Eq. (5) range at ``x`` and
-        at the state one hold ahead."""
+        at the state one hold ahead (one compiled call; :meth:`clamp_reference` is the
+        same in Python)."""
+        lo_f, hi_f = self.foot_m[0] + self.clamp_margin_m, self.foot_m[1] - self.clamp_margin_m
+        dt = self.period_s / self._hold_steps
+        u = self._clamp(x, tau, lo_f, hi_f, self.torque_limit_Nm, dt)
+        return np.asarray(u).ravel()
+
+    def clamp_reference(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """:meth:`clamp` step by step in Python (the compiled one's oracle in the tests)."""
         n = self._n
         lim = self.torque_limit_Nm
         u = np.array(tau, dtype=float)
