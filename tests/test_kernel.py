@@ -166,6 +166,41 @@ def test_no_controller_survives_beyond_the_kernel(fig4, lean40, name):
 
 
 # --------------------------------------------------------------------------------------
+# the warm start from a neighbouring ray
+# --------------------------------------------------------------------------------------
+@pytest.mark.parametrize(("slice_name", "angle"), [("push", 0.0), ("lean", 0.7)])
+def test_a_ray_warm_started_from_its_neighbour_finds_the_cold_rays_scale(fig4, slice_name, angle):
+    """The oracle is the same ray solved cold (from rest, its own path to the optimum)."""
+    step = 2 * math.pi / 36  # the atlas's neighbouring rays
+    prev = kernel_ray(fig4, slice_direction(fig4, slice_name, angle), intervals=30)
+    d = slice_direction(fig4, slice_name, angle + step)
+    cold = kernel_ray(fig4, d, intervals=30)
+    warm = kernel_ray(fig4, d, intervals=30, warm_start=prev)
+    assert cold.success and warm.success, (cold.status, warm.status)
+    # 1e-4: both stop at IPOPT's tol 1e-8 from different starts; the dense check's added
+    # points differ (the warm one starts with its neighbour's), which moves s by ~1e-6
+    assert warm.scale == pytest.approx(cold.scale, rel=1e-4)
+    np.testing.assert_allclose(warm.x0, warm.scale * d, rtol=1e-12)  # the start on this ray
+    # the point of the warm start: far fewer iterations than the cold solve (measured
+    # 15-31 against 169-323 on 120 intervals; a factor 2 leaves room on this grid)
+    assert warm.iterations < cold.iterations / 2, (warm.iterations, cold.iterations)
+
+
+def test_a_neighbour_of_another_program_warm_starts_from_its_motion_only(fig4):
+    """A neighbour on another grid or with other constraints cannot lend its multipliers:
+    its motion is resampled (the general warm start) and the ray is solved as before."""
+    d0, d1 = slice_direction(fig4, "push", 0.0), slice_direction(fig4, "push", 0.17)
+    coarse = kernel_ray(fig4, d0, intervals=20)
+    other_foot = kernel_ray(fig4, d0, intervals=30, foot=(-0.1, 0.12))
+    cold = kernel_ray(fig4, d1, intervals=30)
+    for prev in (coarse, other_foot):
+        res = kernel_ray(fig4, d1, intervals=30, warm_start=prev)
+        assert res.success, res.status
+        # 0.5 %: the issue's tolerance (another start, possibly another local optimum)
+        assert res.scale == pytest.approx(cold.scale, rel=0.005)
+
+
+# --------------------------------------------------------------------------------------
 # CLI and bad input
 # --------------------------------------------------------------------------------------
 def test_cli_prints_the_scale_last(fig4, locked):

@@ -341,6 +341,7 @@ def recoverability_bound(
     solved = _solve(
         model, setup, None, v_unit, w0, ipopt_options, check_per_interval, check_tol, refine_rounds
     )
+    solved.pop("restart")
     return BoundResult(
         impulse_Ns=solved.pop("scale"),
         wall_time_s=time.perf_counter() - t0,
@@ -408,11 +409,25 @@ def _setup(
 
 
 def _solve(
-    model, setup, q_unit, v_unit, w0, ipopt_options, check_per_interval, check_tol, refine_rounds
+    model,
+    setup,
+    q_unit,
+    v_unit,
+    w0,
+    ipopt_options,
+    check_per_interval,
+    check_tol,
+    refine_rounds,
+    restart=None,
 ) -> dict:
     """Maximise the scale ``P`` of the start state ``q(0) = P q_unit, v(0) = P v_unit``
     (free joints; ``q_unit = None``: upright) over motions back to upright rest, with the
-    dense check's refinement rounds; the fields of a result, ``scale`` for the optimum."""
+    dense check's refinement rounds; the fields of a result, ``scale`` for the optimum,
+    and ``restart``: the last solve's ``extra`` points and multipliers ``lam``.
+
+    ``restart`` (the kernel's warm start from a neighbouring ray on the same grid): start
+    with its ``extra`` constraint points and its multipliers ``lam`` (IPOPT's warm start
+    options of :meth:`_Problem.solve`); None (the bound) starts with none of either."""
     d, free = setup["d"], setup["free"]
     S = np.eye(model.nq)[:, free]
     lo_f, hi_f = setup["foot"]
@@ -430,6 +445,8 @@ def _solve(
     problem = _Problem(model, d, S, v_unit, path_fn, lbg_pt, ubg_pt, ipopt_options, q_unit)
     extra = np.zeros((0, 2))  # (interval, s) of the points added by the dense check
     iterations, rounds, lam = 0, 0, None
+    if restart is not None:
+        extra, lam = np.asarray(restart["extra"], dtype=float).reshape(-1, 2), restart["lam"]
     while True:
         wv, stats, lam = problem.solve(w0, extra, lam)
         iterations += int(stats.get("iter_count", 0))
@@ -465,6 +482,7 @@ def _solve(
         "options": options,
         "knots": knots,
         "model": model,
+        "restart": {"extra": extra, "lam": lam, "w": wv},
         **dense,
     }
 
@@ -539,14 +557,13 @@ class _Problem:
             lam_g = np.zeros(len(lbg))
             lam_g[: len(lam[1])] = lam[1]
             args.update(lam_x0=lam[0], lam_g0=lam_g)
-            opts.update(
-                {
-                    "ipopt.warm_start_init_point": "yes",
-                    "ipopt.mu_init": 1e-6,
-                    "ipopt.warm_start_bound_push": 1e-9,
-                    "ipopt.warm_start_mult_bound_push": 1e-9,
-                }
-            )
+            warm = {
+                "ipopt.warm_start_init_point": "yes",
+                "ipopt.mu_init": 1e-6,
+                "ipopt.warm_start_bound_push": 1e-9,
+                "ipopt.warm_start_mult_bound_push": 1e-9,
+            }
+            opts = {**warm, **opts}  # the caller's ipopt_options win over these defaults
         solver = ca.nlpsol("bound", "ipopt", nlp, opts)
         sol = solver(**args)
         lam_out = (np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel())

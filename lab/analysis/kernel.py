@@ -52,6 +52,7 @@ from lab.trajopt.transcription import (
     hermite_from_samples,
     impulse_velocity,
     pack,
+    unpack,
 )
 
 
@@ -84,6 +85,7 @@ class KernelResult(OptimalMotion):
     options: dict[str, Any]
     knots: dict[str, np.ndarray] = field(repr=False)
     model: Any = field(repr=False)
+    restart: dict | None = field(default=None, repr=False)
 
     @property
     def x0(self) -> np.ndarray:
@@ -235,7 +237,12 @@ def kernel_ray(
         warm_start_scale = _default_scale(dvec, n)
     elif not (math.isfinite(warm_start_scale) and warm_start_scale > 0):
         raise ValueError(f"warm_start_scale = {warm_start_scale!r} is not allowed: it must be > 0")
-    w0 = _guess(model, setup["d"], free, warm_start, warm_start_scale, q_unit, v_unit)
+    restart = _same_program(warm_start, setup, dvec)
+    if restart is not None:
+        w0 = _moved(restart["w"], warm_start, dvec, setup["d"], free, n)
+        ipopt_options = {**WARM_IPOPT_OPTIONS, **(ipopt_options or {})}
+    else:
+        w0 = _guess(model, setup["d"], free, warm_start, warm_start_scale, q_unit, v_unit)
     solved = _solve(
         model,
         setup,
@@ -246,6 +253,7 @@ def kernel_ray(
         check_per_interval,
         check_tol,
         refine_rounds,
+        restart,
     )
     return KernelResult(
         wall_time_s=time.perf_counter() - t0,
@@ -289,3 +297,62 @@ def _guess(model, d, free, warm_start, scale, q_unit, v_unit):
     Q, V, C = hermite_from_samples(tr.t, q, v, d, free)
     Q[:, 0], V[:, 0] = q_unit * scale, v_unit * scale
     return pack(scale, Q, V, C)
+
+
+_SPREAD = 0.1  # the moved start's share falls to zero over this fraction of the horizon
+
+# IPOPT from a neighbour's solution and multipliers (lab.analysis.bound._Problem.solve
+# sets warm_start_init_point and pushes of 1e-9): the barrier starts where the
+# neighbour's ended, at IPOPT's tolerance, instead of the bound's refinement 1e-6, which
+# re-walks most of the central path (92 iterations against 15 on the push slice's
+# ray 1 from ray 0, 120 intervals; docs/atlas.md, Speed).
+WARM_IPOPT_OPTIONS = {"ipopt.mu_init": 1e-8}
+_PROGRAM_KEYS = (
+    "foot_m",
+    "friction",
+    "joint_range_rad",
+    "torque_limit_Nm",
+    "hip_locked",
+    "min_normal_N",
+    "torso_above_horizontal",
+)
+
+
+def _same_program(warm_start, setup, dvec) -> dict | None:
+    """The neighbour's ``restart`` (solution, added points, multipliers) if it solved
+    this very program (model, grid, constraints) but for the direction; else None."""
+    if not isinstance(warm_start, KernelResult) or warm_start.restart is None:
+        return None
+    if warm_start.restart["lam"] is None or not warm_start.success:
+        return None
+    if warm_start.discretization != setup["d"] or len(warm_start.direction) != len(dvec):
+        return None
+    o = warm_start.options
+    mine = {
+        "foot_m": setup["foot"],
+        "friction": setup["friction"],
+        "joint_range_rad": setup["ranges"],
+        "torque_limit_Nm": setup["limits"],
+        "hip_locked": setup["hip_locked"],
+        "min_normal_N": setup["min_normal"],
+        "torso_above_horizontal": setup["torso"],
+    }
+    if any(repr(o[k]) != repr(mine[k]) for k in _PROGRAM_KEYS):
+        return None
+    return warm_start.restart
+
+
+def _moved(w, warm_start, dvec, d, free, n) -> np.ndarray:
+    """The neighbour's decision vector with its start moved onto this ray at the
+    neighbour's scale: the first knot exactly, the next knots by a share of the move that
+    falls linearly to zero over the first tenth of the horizon (so the moved start does
+    not leave one interval's continuity to absorb it)."""
+    nf, N = len(free), d.intervals
+    s = float(w[0])
+    k = unpack(w, nf, N, d.degree)
+    dq = s * (dvec[:n][free] - warm_start.direction[:n][free])
+    dv = s * (dvec[n:][free] - warm_start.direction[n:][free])
+    share = np.clip(1.0 - d.knots_s / (_SPREAD * d.horizon_s), 0.0, 1.0)
+    Q = k["Q"] + np.outer(dq, share)
+    V = k["V"] + np.outer(dv, share)
+    return pack(s, Q, V, k["C"])
