@@ -20,7 +20,13 @@ import pytest
 import controllers
 import lab
 from lab.analysis.bound import recoverability_bound
-from lab.analysis.kernel import impulse_direction, kernel_ray, slice_basis, slice_direction
+from lab.analysis.kernel import (
+    impulse_direction,
+    kernel_ray,
+    kernel_rays,
+    slice_basis,
+    slice_direction,
+)
 from lab.analysis.references import HipLockedKernel, RigidPendulum, lip_capture_scale
 from lab.cli.kernel import add_cli
 
@@ -198,6 +204,18 @@ def test_a_neighbour_of_another_program_warm_starts_from_its_motion_only(fig4):
         assert res.success, res.status
         # 0.5 %: the issue's tolerance (another start, possibly another local optimum)
         assert res.scale == pytest.approx(cold.scale, rel=0.005)
+
+
+def test_kernel_rays_chains_near_neighbours_only(fig4):
+    """The atlas's chain: a ray 10 degrees on starts from its neighbour, one 80 degrees
+    on (beyond NEAR_RAD) from rest, and each scale is the ray's own cold scale."""
+    angles = [0.0, math.radians(10), math.radians(90)]
+    dirs = [slice_direction(fig4, "push", a) for a in angles]
+    chain = kernel_rays(fig4, dirs, intervals=20)
+    assert [r.options["start"] for r in chain] == ["rest", "neighbour's multipliers", "rest"]
+    cold = kernel_ray(fig4, dirs[1], intervals=20)
+    # 1e-4: as in the test above (IPOPT's tol from two starts, other added points)
+    assert chain[1].scale == pytest.approx(cold.scale, rel=1e-4)
 
 
 # --------------------------------------------------------------------------------------

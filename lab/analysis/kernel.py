@@ -200,6 +200,13 @@ def kernel_ray(
     result of this function or of the bound (any grid, any direction: its motion, with
     its first knot moved onto this ray) warm-starts from a neighbouring ray; a controller
     name starts from that controller's simulated response from the start state.
+
+    A result of this function on the same program (model, grid, constraints) whose
+    direction is near (within ``NEAR_RAD`` = 30 degrees) is a neighbour: IPOPT starts
+    from its solution (the start moved onto this ray, :func:`_moved`), its dense-check
+    points and its multipliers, with ``WARM_IPOPT_OPTIONS`` (``ipopt_options`` win);
+    should that solve fail, the ray is solved again from the neighbour's motion as
+    above.  ``options["start"]`` says which start gave the result.
     """
     t0 = time.perf_counter()
     n = model.nq
@@ -237,24 +244,24 @@ def kernel_ray(
         warm_start_scale = _default_scale(dvec, n)
     elif not (math.isfinite(warm_start_scale) and warm_start_scale > 0):
         raise ValueError(f"warm_start_scale = {warm_start_scale!r} is not allowed: it must be > 0")
+    args = (model, setup, q_unit if np.any(q_unit) else None, v_unit)
+    rest = (check_per_interval, check_tol, refine_rounds)
     restart = _same_program(warm_start, setup, dvec)
+    solved, warm_iterations, start = None, 0, "neighbour's multipliers"
     if restart is not None:
         w0 = _moved(restart["w"], warm_start, dvec, setup["d"], free, n)
-        ipopt_options = {**WARM_IPOPT_OPTIONS, **(ipopt_options or {})}
-    else:
+        warm_opts = {**WARM_IPOPT_OPTIONS, **(ipopt_options or {})}
+        solved = _solve(*args, w0, warm_opts, *rest, restart)
+        if not solved["success"]:  # e.g. lean 140 deg hip locked: restoration failed
+            warm_iterations, solved = solved["iterations"], None
+    if solved is None:  # the general start (and the fallback of a failed warm start)
         w0 = _guess(model, setup["d"], free, warm_start, warm_start_scale, q_unit, v_unit)
-    solved = _solve(
-        model,
-        setup,
-        q_unit if np.any(q_unit) else None,
-        v_unit,
-        w0,
-        ipopt_options,
-        check_per_interval,
-        check_tol,
-        refine_rounds,
-        restart,
-    )
+        solved = _solve(*args, w0, ipopt_options, *rest)
+        solved["iterations"] += warm_iterations
+        start = "rest" if warm_start is None else "motion"
+        if warm_iterations:
+            start += " after a failed warm start"
+    solved["options"]["start"] = start
     return KernelResult(
         wall_time_s=time.perf_counter() - t0,
         direction=dvec,
@@ -325,7 +332,7 @@ def _same_program(warm_start, setup, dvec) -> dict | None:
         return None
     if warm_start.restart["lam"] is None or not warm_start.success:
         return None
-    if warm_start.discretization != setup["d"] or len(warm_start.direction) != len(dvec):
+    if warm_start.discretization != setup["d"] or not _near(warm_start.direction, dvec):
         return None
     o = warm_start.options
     mine = {
@@ -356,3 +363,37 @@ def _moved(w, warm_start, dvec, d, free, n) -> np.ndarray:
     Q = k["Q"] + np.outer(dq, share)
     V = k["V"] + np.outer(dv, share)
     return pack(s, Q, V, k["C"])
+
+
+def kernel_rays(model, directions, **kw) -> list[KernelResult]:
+    """:func:`kernel_ray` along each of ``directions`` in order, each ray warm-started
+    from the last ray solved successfully before it if that one is near (:func:`_near`;
+    otherwise, and for the first ray, as ``kw``'s ``warm_start`` says):
+    neighbouring rays of a slice in 15-31 IPOPT iterations instead of 170-320
+    (docs/atlas.md, Speed).  Deterministic: the same directions give the same results."""
+    out: list[KernelResult] = []
+    first = kw.pop("warm_start", None)
+    prev = None
+    for d in directions:
+        near = prev is not None and _near(prev.direction, d)
+        res = kernel_ray(model, d, warm_start=prev if near else first, **kw)
+        out.append(res)
+        if res.success:
+            prev = res
+    return out
+
+
+NEAR_RAD = math.radians(30.0)
+
+
+def _near(a, b) -> bool:
+    """Directions at most ``NEAR_RAD`` apart in the state space (the atlas's neighbours,
+    10 degrees apart in a slice's scaled coordinates, are at most 26 degrees apart in
+    ``[q; v]``).  Only a near neighbour's multipliers start IPOPT: from a ray 90 degrees
+    away (the 4-ray atlas of tests/test_atlas.py) the warm start ended 1.3 % away from
+    the cold solve, at another local optimum."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.shape != b.shape:
+        return False
+    cos = float(a @ b) / (np.linalg.norm(a) * np.linalg.norm(b))
+    return cos >= math.cos(NEAR_RAD)

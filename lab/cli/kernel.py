@@ -12,23 +12,29 @@ from lab.core.models import make_model, parse_model
 
 def bench_neighbours(model, slice_name: str, rays: int, count: int, **kw) -> list[str]:
     """Time ``count`` neighbouring rays of ``rays`` over the circle, each warm-started
-    from the previous ray's solution (the first one cold); nothing asserted, printed."""
+    from the previous ray's solution (the first one cold); nothing asserted, printed.
+    The load average is printed beside (the machine may be shared)."""
+    import os
     import time
 
+    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
     lines = [f"kernel rays, {slice_name} slice, {rays} rays over the circle, {kw}"]
+    lines.append(f"  load average {load} on {os.cpu_count()} cores")
     prev = None
     for i in range(count):
         angle = 2 * math.pi * i / rays
         t0, c0 = time.perf_counter(), time.process_time()
         res = kernel_ray(model, slice_direction(model, slice_name, angle), warm_start=prev, **kw)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-        start = "cold" if prev is None else "warm from its neighbour"
+        start = "cold" if prev is None else f"warm: {res.options['start']}"
         lines.append(
             f"  ray {i:2d} at {math.degrees(angle):5.1f} deg: s = {res.scale:.4f}, "
             f"{wall:5.2f} s wall, {cpu:5.2f} s CPU ({start}), {res.iterations} iterations, "
             f"{res.status}"
         )
         prev = res
+    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    lines.append(f"  load average {load}")
     return lines
 
 

@@ -75,6 +75,18 @@ class AtlasSpec:
     def foot(self) -> tuple[float, float]:
         return tuple(self.failure["foot_m"])
 
+    @property
+    def chain(self) -> bool:
+        """``[kernel] chain`` (default true): one case per slice solves its rays in
+        order, each warm-started from its neighbour (:func:`lab.analysis.kernel.kernel_rays`);
+        false: one independent, cold case per ray."""
+        return bool(self.kernel.get("chain", True))
+
+    @property
+    def kernel_params(self) -> dict:
+        """The ``[kernel]`` keys that are :func:`lab.analysis.kernel.kernel_ray` keywords."""
+        return {k: v for k, v in self.kernel.items() if k != "chain"}
+
 
 def available() -> list[str]:
     """Names of the shipped atlas studies (``studies/atlas/*.toml``)."""
@@ -175,8 +187,53 @@ def kernel_desc(spec: AtlasSpec, direction, fingerprint: str) -> dict:
         "model": spec.model,
         "direction": [float(x) for x in direction],
         "failure": spec.failure,
-        "params": spec.kernel,
+        "params": spec.kernel_params,
         "code": fingerprint,
+    }
+
+
+def kernel_chain_desc(spec: AtlasSpec, directions, fingerprint: str) -> dict:
+    """One case for a slice's rays in order (kind ``python``: this module's :func:`run`)."""
+    return {
+        "kind": "python",
+        "module": __name__,
+        "study": {
+            "model": spec.model,
+            "directions": [[float(x) for x in d] for d in directions],
+            "failure": spec.failure,
+            "params": spec.kernel_params,
+        },
+        "variant": {},
+        "trajectory_dt_s": None,
+        "code": fingerprint,
+    }
+
+
+def run(study: dict) -> dict:
+    """The worker side of :func:`kernel_chain_desc`: the kernel along every direction,
+    each ray warm-started from its neighbour (:func:`lab.analysis.kernel.kernel_rays`)."""
+    from lab.analysis.kernel import kernel_rays
+    from lab.core.failure import FailureCriteria
+
+    f = dict(study["failure"])
+    f["foot_m"] = tuple(f["foot_m"])
+    model = make_model(study["model"]["builder"], study["model"]["params"])
+    res = kernel_rays(
+        model,
+        study["directions"],
+        foot=f["foot_m"],
+        criteria=FailureCriteria(**f),
+        **study["params"],
+    )
+    return {
+        "summary": {
+            "kernel_scale": [float(r.scale) for r in res],
+            "kernel_success": [bool(r.success) for r in res],
+            "kernel_status": [str(r.status) for r in res],
+            "kernel_wall_s": [float(r.wall_time_s) for r in res],
+            "kernel_iterations": [int(r.iterations) for r in res],
+            "max_scaled_violation": [float(r.max_scaled_violation) for r in res],
+        }
     }
 
 
@@ -267,9 +324,13 @@ def run_atlas(
                 drv = _Driver(ex, store, bar, win)
                 drv.stats = RunStats(fingerprint=fp)
                 for sl in spec.slices:
-                    for angle in ray_angles(spec.rays):
-                        d = slice_direction(model, sl, float(angle), spec.foot)
-                        _plan_ray(drv, spec, sl, float(angle), d, fp, rows)
+                    angles = [float(a) for a in ray_angles(spec.rays)]
+                    dirs = [slice_direction(model, sl, a, spec.foot) for a in angles]
+                    if spec.chain:
+                        _plan_chain(drv, spec, sl, angles, dirs, fp, rows)
+                        continue
+                    for angle, d in zip(angles, dirs):
+                        _plan_ray(drv, spec, sl, angle, d, fp, rows)
                 drv.run()
                 bar.close()
                 stats = drv.stats
@@ -288,8 +349,8 @@ def run_atlas(
 _EXTRA = ("outcome", "monotone", "cases_run", "error")
 
 
-def _plan_ray(drv, spec, sl, angle, d, fp, rows) -> None:
-    krow = {
+def _kernel_row(sl, angle) -> dict:
+    return {
         "slice": sl,
         "angle_rad": angle,
         "controller": "kernel",
@@ -301,21 +362,43 @@ def _plan_ray(drv, spec, sl, angle, d, fp, rows) -> None:
         "cases_run": 1,
         "error": "",
     }
+
+
+def _on_kernel(drv, spec, krow, d, fp, rows, status, result, error) -> None:
+    """A ray's kernel is known (or failed): its row, then its controllers' searches."""
+    if status != "ok" or not result["kernel_success"]:
+        krow["error"] = error or result["kernel_status"]
+    if status != "ok":
+        return
+    s_k = float(result["kernel_scale"])
+    krow["scale"] = krow["kernel_scale"] = s_k
+    for c in spec.controllers:
+        row = dict(krow, controller=c, error="")
+        rows.append(row)
+        _advance(drv, spec, c, Search(spec.search), row, d, s_k, fp)
+
+
+def _plan_ray(drv, spec, sl, angle, d, fp, rows) -> None:
+    krow = _kernel_row(sl, angle)
     rows.append(krow)
 
     def on_kernel(rec):
-        if rec["status"] != "ok" or not rec["result"]["kernel_success"]:
-            krow["error"] = rec.get("error") or rec["result"]["kernel_status"]
-        if rec["status"] != "ok":
-            return
-        s_k = float(rec["result"]["kernel_scale"])
-        krow["scale"] = krow["kernel_scale"] = s_k
-        for c in spec.controllers:
-            row = dict(krow, controller=c, error="")
-            rows.append(row)
-            _advance(drv, spec, c, Search(spec.search), row, d, s_k, fp)
+        _on_kernel(drv, spec, krow, d, fp, rows, rec["status"], rec["result"], rec.get("error"))
 
     drv.request(kernel_desc(spec, d, fp), on_kernel, spec.name, "kernel", None, (0,))
+
+
+def _plan_chain(drv, spec, sl, angles, dirs, fp, rows) -> None:
+    krows = [_kernel_row(sl, a) for a in angles]
+    rows.extend(krows)
+
+    def on_chain(rec):
+        res = rec["result"]
+        for i, (krow, d) in enumerate(zip(krows, dirs)):
+            one = None if res is None else {k: v[i] for k, v in res.items()}
+            _on_kernel(drv, spec, krow, d, fp, rows, rec["status"], one, rec.get("error"))
+
+    drv.request(kernel_chain_desc(spec, dirs, fp), on_chain, spec.name, "kernel", None, (0,))
 
 
 def _advance(drv, spec, c, search: Search, row, d, s_k, fp) -> None:
