@@ -313,7 +313,9 @@ _SPREAD = 0.1  # the moved start's share falls to zero over this fraction of the
 # neighbour's ended, at IPOPT's tolerance, instead of the bound's refinement 1e-6, which
 # re-walks most of the central path (92 iterations against 15 on the push slice's
 # ray 1 from ray 0, 120 intervals; docs/atlas.md, Speed).
-WARM_IPOPT_OPTIONS = {"ipopt.mu_init": 1e-8}
+# A neighbour far from this ray's optimum (push 100 -> 110 deg: s from 3.1 to 7.4) took
+# 376 iterations warm, 24 cold: past 100 iterations the warm start is given up.
+WARM_IPOPT_OPTIONS = {"ipopt.mu_init": 1e-8, "ipopt.max_iter": 100}
 _PROGRAM_KEYS = (
     "foot_m",
     "friction",
