@@ -205,8 +205,9 @@ def kernel_ray(
     direction is near (within ``NEAR_RAD`` = 30 degrees) is a neighbour: IPOPT starts
     from its solution (the start moved onto this ray, :func:`_moved`), its dense-check
     points and its multipliers, with ``WARM_IPOPT_OPTIONS`` (``ipopt_options`` win);
-    should that solve fail, the ray is solved again from the neighbour's motion as
-    above.  ``options["start"]`` says which start gave the result.
+    should that solve fail (or pass ``ipopt.max_iter`` = 100), the ray is solved again
+    from rest, as with ``warm_start = None``.  ``options["start"]`` says which start gave
+    the result.
     """
     t0 = time.perf_counter()
     n = model.nq
@@ -254,6 +255,7 @@ def kernel_ray(
         solved = _solve(*args, w0, warm_opts, *rest, restart)
         if not solved["success"]:  # e.g. lean 140 deg hip locked: restoration failed
             warm_iterations, solved = solved["iterations"], None
+            warm_start = None  # from rest: push 120 deg from 110's motion took 179, cold 163
     if solved is None:  # the general start (and the fallback of a failed warm start)
         w0 = _guess(model, setup["d"], free, warm_start, warm_start_scale, q_unit, v_unit)
         solved = _solve(*args, w0, ipopt_options, *rest)
