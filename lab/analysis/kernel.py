@@ -52,6 +52,7 @@ from lab.trajopt.transcription import (
     hermite_from_samples,
     impulse_velocity,
     pack,
+    unpack,
 )
 
 
@@ -84,6 +85,7 @@ class KernelResult(OptimalMotion):
     options: dict[str, Any]
     knots: dict[str, np.ndarray] = field(repr=False)
     model: Any = field(repr=False)
+    restart: dict | None = field(default=None, repr=False)
 
     @property
     def x0(self) -> np.ndarray:
@@ -198,6 +200,14 @@ def kernel_ray(
     result of this function or of the bound (any grid, any direction: its motion, with
     its first knot moved onto this ray) warm-starts from a neighbouring ray; a controller
     name starts from that controller's simulated response from the start state.
+
+    A result of this function on the same program (model, grid, constraints) whose
+    direction is near (within ``NEAR_RAD`` = 30 degrees) is a neighbour: IPOPT starts
+    from its solution (the start moved onto this ray, :func:`_moved`), its dense-check
+    points and its multipliers, with ``WARM_IPOPT_OPTIONS`` (``ipopt_options`` win);
+    should that solve fail (or pass ``ipopt.max_iter`` = 100), the ray is solved again
+    from rest, as with ``warm_start = None``.  ``options["start"]`` says which start gave
+    the result.
     """
     t0 = time.perf_counter()
     n = model.nq
@@ -235,18 +245,25 @@ def kernel_ray(
         warm_start_scale = _default_scale(dvec, n)
     elif not (math.isfinite(warm_start_scale) and warm_start_scale > 0):
         raise ValueError(f"warm_start_scale = {warm_start_scale!r} is not allowed: it must be > 0")
-    w0 = _guess(model, setup["d"], free, warm_start, warm_start_scale, q_unit, v_unit)
-    solved = _solve(
-        model,
-        setup,
-        q_unit if np.any(q_unit) else None,
-        v_unit,
-        w0,
-        ipopt_options,
-        check_per_interval,
-        check_tol,
-        refine_rounds,
-    )
+    args = (model, setup, q_unit if np.any(q_unit) else None, v_unit)
+    rest = (check_per_interval, check_tol, refine_rounds)
+    restart = _same_program(warm_start, setup, dvec)
+    solved, warm_iterations, start = None, 0, "neighbour's multipliers"
+    if restart is not None:
+        w0 = _moved(restart["w"], warm_start, dvec, setup["d"], free, n)
+        warm_opts = {**WARM_IPOPT_OPTIONS, **(ipopt_options or {})}
+        solved = _solve(*args, w0, warm_opts, *rest, restart)
+        if not solved["success"]:  # e.g. lean 140 deg hip locked: restoration failed
+            warm_iterations, solved = solved["iterations"], None
+            warm_start = None  # from rest: push 120 deg from 110's motion took 179, cold 163
+    if solved is None:  # the general start (and the fallback of a failed warm start)
+        w0 = _guess(model, setup["d"], free, warm_start, warm_start_scale, q_unit, v_unit)
+        solved = _solve(*args, w0, ipopt_options, *rest)
+        solved["iterations"] += warm_iterations
+        start = "rest" if warm_start is None else "motion"
+        if warm_iterations:
+            start += " after a failed warm start"
+    solved["options"]["start"] = start
     return KernelResult(
         wall_time_s=time.perf_counter() - t0,
         direction=dvec,
@@ -289,3 +306,98 @@ def _guess(model, d, free, warm_start, scale, q_unit, v_unit):
     Q, V, C = hermite_from_samples(tr.t, q, v, d, free)
     Q[:, 0], V[:, 0] = q_unit * scale, v_unit * scale
     return pack(scale, Q, V, C)
+
+
+_SPREAD = 0.1  # the moved start's share falls to zero over this fraction of the horizon
+
+# IPOPT from a neighbour's solution and multipliers (lab.analysis.bound._Problem.solve
+# sets warm_start_init_point and pushes of 1e-9): the barrier starts where the
+# neighbour's ended, at IPOPT's tolerance, instead of the bound's refinement 1e-6, which
+# re-walks most of the central path (92 iterations against 15 on the push slice's
+# ray 1 from ray 0, 120 intervals; docs/atlas.md, Speed).
+# A neighbour far from this ray's optimum (push 100 -> 110 deg: s from 3.1 to 7.4) took
+# 376 iterations warm, 24 cold: past 100 iterations the warm start is given up.
+WARM_IPOPT_OPTIONS = {"ipopt.mu_init": 1e-8, "ipopt.max_iter": 100}
+_PROGRAM_KEYS = (
+    "foot_m",
+    "friction",
+    "joint_range_rad",
+    "torque_limit_Nm",
+    "hip_locked",
+    "min_normal_N",
+    "torso_above_horizontal",
+)
+
+
+def _same_program(warm_start, setup, dvec) -> dict | None:
+    """The neighbour's ``restart`` (solution, added points, multipliers) if it solved
+    this very program (model, grid, constraints) but for the direction; else None."""
+    if not isinstance(warm_start, KernelResult) or warm_start.restart is None:
+        return None
+    if warm_start.restart["lam"] is None or not warm_start.success:
+        return None
+    if warm_start.discretization != setup["d"] or not _near(warm_start.direction, dvec):
+        return None
+    o = warm_start.options
+    mine = {
+        "foot_m": setup["foot"],
+        "friction": setup["friction"],
+        "joint_range_rad": setup["ranges"],
+        "torque_limit_Nm": setup["limits"],
+        "hip_locked": setup["hip_locked"],
+        "min_normal_N": setup["min_normal"],
+        "torso_above_horizontal": setup["torso"],
+    }
+    if any(repr(o[k]) != repr(mine[k]) for k in _PROGRAM_KEYS):
+        return None
+    return warm_start.restart
+
+
+def _moved(w, warm_start, dvec, d, free, n) -> np.ndarray:
+    """The neighbour's decision vector with its start moved onto this ray at the
+    neighbour's scale: the first knot exactly, the next knots by a share of the move that
+    falls linearly to zero over the first tenth of the horizon (so the moved start does
+    not leave one interval's continuity to absorb it)."""
+    nf, N = len(free), d.intervals
+    s = float(w[0])
+    k = unpack(w, nf, N, d.degree)
+    dq = s * (dvec[:n][free] - warm_start.direction[:n][free])
+    dv = s * (dvec[n:][free] - warm_start.direction[n:][free])
+    share = np.clip(1.0 - d.knots_s / (_SPREAD * d.horizon_s), 0.0, 1.0)
+    Q = k["Q"] + np.outer(dq, share)
+    V = k["V"] + np.outer(dv, share)
+    return pack(s, Q, V, k["C"])
+
+
+def kernel_rays(model, directions, **kw) -> list[KernelResult]:
+    """:func:`kernel_ray` along each of ``directions`` in order, each ray warm-started
+    from the last ray solved successfully before it if that one is near (:func:`_near`;
+    otherwise, and for the first ray, as ``kw``'s ``warm_start`` says):
+    neighbouring rays of a slice in 15-31 IPOPT iterations instead of 170-320
+    (docs/atlas.md, Speed).  Deterministic: the same directions give the same results."""
+    out: list[KernelResult] = []
+    first = kw.pop("warm_start", None)
+    prev = None
+    for d in directions:
+        near = prev is not None and _near(prev.direction, d)
+        res = kernel_ray(model, d, warm_start=prev if near else first, **kw)
+        out.append(res)
+        if res.success:
+            prev = res
+    return out
+
+
+NEAR_RAD = math.radians(30.0)
+
+
+def _near(a, b) -> bool:
+    """Directions at most ``NEAR_RAD`` apart in the state space (the atlas's neighbours,
+    10 degrees apart in a slice's scaled coordinates, are at most 26 degrees apart in
+    ``[q; v]``).  Only a near neighbour's multipliers start IPOPT: from a ray 90 degrees
+    away (the 4-ray atlas of tests/test_atlas.py) the warm start ended 1.3 % away from
+    the cold solve, at another local optimum."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.shape != b.shape:
+        return False
+    cos = float(a @ b) / (np.linalg.norm(a) * np.linalg.norm(b))
+    return cos >= math.cos(NEAR_RAD)
