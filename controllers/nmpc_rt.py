@@ -88,7 +88,7 @@ import scipy.sparse
 from controllers.base import Command, SampledController
 from controllers.lqr import lqr_weights
 from controllers.registry import register
-from lab.core.params import HIP_TORQUE_LIMIT_NM, check_foot, check_positive
+from lab.core.params import HIP_TORQUE_LIMIT_NM, check_foot, check_positive, check_range
 from lab.sim.rollout import compile_function
 
 QP_SOLVERS = ("hpipm", "fatrop", "qrqp", "osqp")
@@ -358,7 +358,9 @@ class RealTimeNMPC(SampledController):
     ):
         self.period_s = check_positive("period_s", period_s)
         self.horizon_s = check_positive("horizon_s", horizon_s)
-        self.max_step_s = check_positive("max_step_s", max_step_s)
+        # RK4 substeps: at least 0.1 ms (finer only multiplies the work: the model's
+        # fastest mode is tens of ms), at most the horizon
+        self.max_step_s = check_range("max_step_s", max_step_s, 1e-4, self.horizon_s)
         for name, val, lo in (
             ("intervals", intervals, 2),
             ("sqp_iterations", sqp_iterations, 1),

@@ -326,6 +326,10 @@ def test_what_fuzzing_found_in_controllers_and_studies():
     huge = {**BASE, "model": {"params": {"L2": 1e300}}}
     with pytest.raises(ValueError, match=r"fz\.toml.*length_m = 1e\+300.*\(0, 1000\]"):
         S.from_dict(huge, file=FILE)
+    # nmpc_rt's RK4 substep of 1e-300 s asked for more substeps than an int holds, and
+    # the stage builder ended in an UnboundLocalError (the integrated merge's make fuzz)
+    with pytest.raises(ValueError, match=r"max_step_s = 1e-300 .*\[0.0001, 1.0\]"):
+        controllers.make("nmpc_rt", _model("nmpc_rt"), max_step_s=1e-300)
 
 
 # --- compare-human recordings ---------------------------------------------------------
