@@ -29,8 +29,11 @@ docs: $(STAMP)
 
 # The property tests of tests/test_fuzz.py with the "fuzz" Hypothesis profile: twenty
 # times the examples of `make test`, fresh random draws; prints how many ran.
+# BALANCE_LAB_JIT=0: thousands of controllers are built, and compiling each one's
+# Functions to C (nmpc_rt's take seconds) would be most of the time; the checks are
+# of the inputs, which the virtual machine sees the same.
 fuzz: $(STAMP)
-	HYPOTHESIS_PROFILE=fuzz $(BIN)/python -m pytest -q tests/test_fuzz.py --hypothesis-show-statistics
+	BALANCE_LAB_JIT=0 HYPOTHESIS_PROFILE=fuzz $(BIN)/python -m pytest -q tests/test_fuzz.py --hypothesis-show-statistics
 
 bench: $(STAMP)
 	$(BIN)/balance-lab bench

@@ -160,8 +160,10 @@ def test_a_mutated_study_loads_or_names_the_key_and_file(mutations):
         names = {part for s, k, _ in mutations for part in (s, *k.split("."))} - {"", "top"}
         assert any(n in msg for n in names), (msg, mutations)  # and a key it broke
         return
-    # loaded: the values given are the values kept (nothing silently replaced)
-    for section, key, value in mutations:
+    # loaded: the values given are the values kept (nothing silently replaced); a key
+    # mutated twice keeps its last value
+    last = {(section, key): value for section, key, value in mutations}
+    for (section, key), value in last.items():
         if section in KEPT and "." not in key and isinstance(value, (int, float)):
             if not isinstance(value, bool) and isinstance(data.get(section), dict):
                 kept = getattr(getattr(study, KEPT[section]), key)
