@@ -96,6 +96,11 @@ def _number(name: str, value, rule: str) -> float:
         raise ValueError(f"{name} = {value!r} is not allowed: it must be {rule}") from None
 
 
+# The condensed QP is dense in N nu: 2,000 periods (20 s at 10 ms) is a 4,000 x 4,000
+# Hessian, 128 MB; the lab's studies use at most 200.
+MAX_HORIZON_STEPS = 2000
+
+
 def _check_horizon(period_s, horizon_s) -> tuple[float, float, int]:
     for name, val in (("period_s", period_s), ("horizon_s", horizon_s)):
         v = _number(name, val, "a finite time > 0 s")
@@ -107,6 +112,11 @@ def _check_horizon(period_s, horizon_s) -> tuple[float, float, int]:
         raise ValueError(
             f"horizon_s = {horizon_s!r} is not allowed with period_s = {period_s!r}: the "
             "lookahead must be a whole number (>= 1) of control periods"
+        )
+    if N > MAX_HORIZON_STEPS:
+        raise ValueError(
+            f"horizon_s = {horizon_s!r} is not allowed with period_s = {period_s!r}: it is "
+            f"{N} periods, and the lookahead may be at most {MAX_HORIZON_STEPS} periods"
         )
     return period_s, horizon_s, N
 

@@ -332,6 +332,9 @@ def test_what_fuzzing_found_in_controllers_and_studies():
     # the stage builder ended in an UnboundLocalError (the integrated merge's make fuzz)
     with pytest.raises(ValueError, match=r"max_step_s = 1e-300 .*\[0.0001, 1.0\]"):
         controllers.make("nmpc_rt", _model("nmpc_rt"), max_step_s=1e-300)
+    # a 7950 s clqr lookahead asked numpy for a 9.2 TiB matrix
+    with pytest.raises(ValueError, match=r"horizon_s = 7950.*at most 2000 periods"):
+        controllers.make("clqr", _model("clqr"), horizon_s=7950)
 
 
 # --- compare-human recordings ---------------------------------------------------------
