@@ -361,3 +361,43 @@ def test_bad_arguments_are_refused(fig4):
         recoverability_bound(fig4, torque_limit_Nm=(1.0,))
     with pytest.raises(ValueError, match="hip_locked"):
         recoverability_bound(_point_mass(), (0, 1.0), hip_locked=True)
+
+
+@pytest.mark.parametrize("hip_locked", [False, True])
+def test_assembled_derivatives_equal_casadis_own(fig4, hip_locked):
+    """IPOPT's ``jac_g`` and ``hess_lag`` are assembled point by point
+    (``_Problem._functions``); the oracle is CasADi's own MX derivatives of the same
+    rows, on a small grid with dense-check points added, at a random point with random
+    multipliers (the friction cone on, so every row kind is there)."""
+    import casadi as ca
+
+    from lab.analysis import bound as B
+    from lab.trajopt.transcription import impulse_velocity, path_function
+
+    setup = B._setup(
+        fig4, (-0.1, 0.1), friction=0.8, joint_range_rad=None, torque_limit_Nm=1000.0,
+        hip_locked=hip_locked, min_normal_N=None, torso_above_horizontal=None,
+        horizon_s=1.0, intervals=5, degree=3, points_per_interval=None, check_tol=1e-3,
+        criteria=None,
+    )  # fmt: skip
+    free = setup["free"]
+    S = np.eye(fig4.nq)[:, free]
+    fn, lb, ub = path_function(
+        fig4, setup["foot"], setup["friction"], setup["min_normal"], setup["limits"],
+        setup["ranges"], setup["torso"], setup["mg"],
+    )  # fmt: skip
+    v_unit = impulse_velocity(fig4, free=free)[free]
+    prob = B._Problem(fig4, setup["d"], S, v_unit, fn, lb, ub, None)
+    extra = np.array([[0, 0.3], [3, 0.77], [3, 0.1]])
+    g, funcs = prob._functions(extra)
+    rng = np.random.default_rng(7)
+    x = rng.normal(size=prob.w.size1())
+    lam = rng.normal(size=g.size1())
+    _, J = funcs["jac_g"](x, ca.DM.zeros(0, 1))
+    H = funcs["hess_lag"](x, ca.DM.zeros(0, 1), 0.7, lam)
+    J_ref = ca.Function("J", [prob.w], [ca.jacobian(g, prob.w)])(x)
+    lag = 0.7 * -prob.P + ca.dot(ca.DM(lam), g)
+    H_ref = ca.Function("H", [prob.w], [ca.triu(ca.hessian(lag, prob.w)[0])])(x)
+    np.testing.assert_allclose(np.array(J), np.array(J_ref), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(np.array(H), np.array(H_ref), rtol=1e-10, atol=1e-9)
+    assert np.abs(np.array(H)).max() > 1.0  # the comparison is not between zeros

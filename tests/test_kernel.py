@@ -176,12 +176,18 @@ def test_no_controller_survives_beyond_the_kernel(fig4, lean40, name):
 # --------------------------------------------------------------------------------------
 @pytest.mark.parametrize(("slice_name", "angle"), [("push", 0.0), ("lean", 0.7)])
 def test_a_ray_warm_started_from_its_neighbour_finds_the_cold_rays_scale(fig4, slice_name, angle):
-    """The oracle is the same ray solved cold (from rest, its own path to the optimum)."""
+    """The oracle is the same ray solved cold (from rest, its own path to the optimum).
+
+    40 intervals: on the coarsest grids the program has local optima a few tenths of a
+    percent apart, and IPOPT's adaptive and monotone barrier rules reach different ones
+    from rest (push 10 deg on 30 intervals: 0.38329 against 0.38479; lean 50 deg on 60:
+    1.15677 against 1.15505); on 40 both give the same optimum to 1e-15 on both rays,
+    and on the atlas's 120 they agree to 2.4e-6 on all 72 rays (docs/atlas.md, Speed)."""
     step = 2 * math.pi / 36  # the atlas's neighbouring rays
-    prev = kernel_ray(fig4, slice_direction(fig4, slice_name, angle), intervals=30)
+    prev = kernel_ray(fig4, slice_direction(fig4, slice_name, angle), intervals=40)
     d = slice_direction(fig4, slice_name, angle + step)
-    cold = kernel_ray(fig4, d, intervals=30)
-    warm = kernel_ray(fig4, d, intervals=30, warm_start=prev)
+    cold = kernel_ray(fig4, d, intervals=40)
+    warm = kernel_ray(fig4, d, intervals=40, warm_start=prev)
     assert cold.success and warm.success, (cold.status, warm.status)
     # 1e-4: both stop at IPOPT's tol 1e-8 from different starts; the dense check's added
     # points differ (the warm one starts with its neighbour's), which moves s by ~1e-6
@@ -211,10 +217,11 @@ def test_kernel_rays_chains_near_neighbours_only(fig4):
     on (beyond NEAR_RAD) from rest, and each scale is the ray's own cold scale."""
     angles = [0.0, math.radians(10), math.radians(90)]
     dirs = [slice_direction(fig4, "push", a) for a in angles]
-    chain = kernel_rays(fig4, dirs, intervals=20)
+    chain = kernel_rays(fig4, dirs, intervals=40)
     assert [r.options["start"] for r in chain] == ["rest", "neighbour's multipliers", "rest"]
-    cold = kernel_ray(fig4, dirs[1], intervals=20)
-    # 1e-4: as in the test above (IPOPT's tol from two starts, other added points)
+    cold = kernel_ray(fig4, dirs[1], intervals=40)
+    # 1e-4: as in the test above (IPOPT's tol from two starts, other added points; 40
+    # intervals for the reason given there: on 20, 0.37386 warm against 0.37048 cold)
     assert chain[1].scale == pytest.approx(cold.scale, rel=1e-4)
 
 

@@ -45,8 +45,10 @@ radians) exceeds ``check_tol`` = 1e-3, the worst such point of that interval is 
 as a constraint point and the NLP is solved again from its last solution (at most
 ``refine_rounds`` times).  The result reports what the dense check still sees.
 
-Defaults: T = 3 s, 240 intervals (12.5 ms), p = 3, 7 points per interval; one solve
-for the Fig. 4 model takes 12-19 s on the lab's 2-core machine.  Refinement (Fig. 4,
+Defaults: T = 3 s, 240 intervals (12.5 ms), p = 3, 7 points per interval.  IPOPT gets
+the constraint Jacobian and the Lagrangian's Hessian assembled point by point from one
+compiled function of an interval's own variables (:class:`_Problem`), and starts cold
+with its adaptive barrier rule (times: docs/bound.md).  Refinement (Fig. 4,
 impulse at the torso middle, foot +-0.1 m, no friction limit, hip limit 1000 N m,
 cold starts; ``balance-lab bound --intervals 30 --refine``)::
 
@@ -95,6 +97,7 @@ import pandas as pd
 
 from lab.core.failure import FailureCriteria
 from lab.core.params import HIP_TORQUE_LIMIT_NM, check_foot, check_positive
+from lab.sim.rollout import compile_function
 from lab.trajopt.transcription import (
     Discretization,
     dense_check,
@@ -489,7 +492,23 @@ def _solve(
 
 class _Problem:
     """The NLP of the module docstring on one grid; :meth:`solve` takes the extra
-    constraint points as (interval, s) rows."""
+    constraint points as (interval, s) rows.
+
+    Derivatives.  Every path row at a point of interval ``k`` depends only on that
+    interval's own variables ``w_k = (q_k, v_k, c_k2, .., c_kp)`` (the polynomial is
+    linear in them), and the continuity rows and the objective are linear.  So the
+    constraint Jacobian is one small block per point, and the Lagrangian's Hessian is
+    block diagonal::
+
+        H = sum_points E_k^T  d2(lam_i^T g(w_k, s_i)) / dw_k^2  E_k
+
+    with ``E_k`` selecting ``w_k``.  :func:`_point_derivatives` writes the block of one
+    point (an SX function of ``w_k``, its multipliers and ``s``), compiled once per
+    model, constraints and grid and mapped over all points; IPOPT gets the assembled
+    ``jac_g`` and ``hess_lag``.  CasADi's own MX derivatives of the mapped rows are
+    the same matrices, evaluated about 20 times slower (one forward-over-reverse
+    sweep of the whole grid per colour of the Hessian).
+    """
 
     def __init__(self, model, d, S, v_unit, path_fn, lbg_pt, ubg_pt, ipopt_options, q_unit=None):
         self.model, self.d, self.S = model, d, S
@@ -501,9 +520,9 @@ class _Problem:
         Vk = ca.MX.sym("V", nf, N + 1)
         self.Ck = [ca.MX.sym(f"C{j}", nf, N) for j in range(2, p + 1)]
         self.w = ca.vertcat(self.P, ca.vec(Qk), ca.vec(Vk), *[ca.vec(c) for c in self.Ck])
-        self.Q0, self.V0 = Qk[:, :N], Vk[:, :N]
+        Q0, V0 = Qk[:, :N], Vk[:, :N]
         # continuity of (q, v) at the knots, rest before the push, rest at T
-        q_end, v_end, _ = poly(self.Q0, self.V0, self.Ck, h, 1.0)
+        q_end, v_end, _ = poly(Q0, V0, self.Ck, h, 1.0)
         self.g_eq = ca.vertcat(
             ca.vec(Qk[:, 1:] - q_end),
             ca.vec((Vk[:, 1:] - v_end) * h),  # scaled to radians, like the q rows
@@ -512,9 +531,15 @@ class _Problem:
             Qk[:, N],
             Vk[:, N] * h,
         )
-        # the regular constraint points: every interval at the same nodes
-        cols = [self._at(np.arange(N), np.full(N, s)) for s in d.nodes]
-        self.g_grid = self._path(*(ca.horzcat(*c) for c in zip(*cols)))
+        w0 = ca.DM.zeros(self.w.size1())
+        jac_eq = ca.Function("jac_eq", [self.w], [ca.jacobian(self.g_eq, self.w)])
+        self._jac_eq = ca.sparsify(jac_eq(w0))  # linear rows: a constant matrix
+        # the positions in w of each interval's variables (q_k, v_k, c_k2, ..): columns
+        base = np.arange(nf)
+        rows = [1 + base, 1 + nf * (N + 1) + base]
+        rows += [1 + 2 * nf * (N + 1) + (j - 2) * nf * N + base for j in range(2, p + 1)]
+        self._idx = np.concatenate(rows)[:, None] + nf * np.arange(N)[None, :]
+        self._deriv = _point_derivatives(path_fn, nf, p, h, S)
         self.opts = {
             "ipopt.print_level": 0,
             "ipopt.sb": "yes",
@@ -523,47 +548,77 @@ class _Problem:
             "ipopt.constr_viol_tol": 1e-9,
             "ipopt.max_iter": 3000,
         }
-        self.opts.update(ipopt_options or {})
+        self.user_opts = dict(ipopt_options or {})
 
-    def _at(self, k, s):
-        """(q, v, a) (nq, len(k)) of the polynomials of intervals ``k`` at ``s``."""
-        h = self.d.h_s
-        k = [int(x) for x in k]
-        s = ca.repmat(ca.DM(np.asarray(s, dtype=float)).T, self.nf, 1)
-        Q0, V0 = self.Q0[:, k], self.V0[:, k]
-        C = [c[:, k] for c in self.Ck]
-        q, v, a = poly(Q0, V0, C, h, s)
-        Sd = ca.DM(self.S)
-        return ca.mtimes(Sd, q), ca.mtimes(Sd, v), ca.mtimes(Sd, a)
-
-    def _path(self, q, v, a):
-        return ca.vec(self.path_fn.map(q.size2())(q, v, a))
+    def _functions(self, extra):
+        """The NLP's rows ``g`` and IPOPT's ``jac_g`` and ``hess_lag`` with the
+        constraint points of the grid (every interval at the same nodes) and the
+        ``extra`` (interval, s) points, point after point."""
+        d, D = self.d, self._deriv
+        N, npts, n = d.intervals, d.points_per_interval, self.w.size1()
+        k = np.concatenate([np.repeat(np.arange(N), npts), extra[:, 0].astype(int)])
+        s = np.concatenate([np.tile(d.nodes, N), extra[:, 1]])
+        n_pt, nr, nw = len(k), len(self.lbg_pt), self._idx.shape[0]
+        idx = self._idx[:, k]  # (nw, points)
+        W = ca.reshape(self.w[idx.T.ravel().tolist()], nw, n_pt)
+        s_row = ca.DM(s).T
+        g = ca.vertcat(self.g_eq, ca.vec(D["g"].map(n_pt)(W, s_row)))
+        lam_f, p = ca.MX.sym("lam_f"), ca.MX.sym("p", 0, 1)
+        lam_g = ca.MX.sym("lam_g", g.size1())
+        n_eq = self.g_eq.size1()
+        LAM = ca.reshape(lam_g[n_eq:], nr, n_pt)
+        # Jacobian: point i's rows, its interval's columns
+        jr, jc = D["jac_sparsity"].get_triplet()
+        rows = np.asarray(jr)[None, :] + nr * np.arange(n_pt)[:, None]
+        cols = idx.T[:, jc]
+        jac_pts = ca.vec(D["jac"].map(n_pt)(W, s_row))
+        J = ca.vertcat(self._jac_eq, _scatter(jac_pts, rows.ravel(), cols.ravel(), nr * n_pt, n))
+        # Hessian: the points of one interval add up (a sparse sum matrix)
+        hr, hc = D["hess_sparsity"].get_triplet()
+        hess_pts = ca.vec(D["hess"].map(n_pt)(W, LAM, s_row))
+        H = _assemble(hess_pts, idx.T[:, hr].ravel(), idx.T[:, hc].ravel(), n)
+        jac_g = ca.Function("jac_g", [self.w, p], [g, J], ["x", "p"], ["g", "jac_g_x"])
+        hess = ca.Function(
+            "hess_lag",
+            [self.w, p, lam_f, lam_g],
+            [H],
+            ["x", "p", "lam_f", "lam_g"],
+            ["triu_hess_gamma_x_x"],
+        )
+        return g, {"jac_g": jac_g, "hess_lag": hess}
 
     def solve(self, w0, extra, lam=None):
         """Solve from ``w0``; ``lam = (lam_x, lam_g)`` of a previous solve on a prefix of
         these constraints warm-starts IPOPT's multipliers too."""
-        g = [self.g_eq, self.g_grid]
-        n_pts = self.d.intervals * self.d.points_per_interval
-        if len(extra):
-            g.append(self._path(*self._at(extra[:, 0], extra[:, 1])))
-            n_pts += len(extra)
+        extra = np.asarray(extra, dtype=float).reshape(-1, 2)
+        n_pts = self.d.intervals * self.d.points_per_interval + len(extra)
         n_eq = self.g_eq.size1()
         lbg = np.concatenate([np.zeros(n_eq), np.tile(self.lbg_pt, n_pts)])
         ubg = np.concatenate([np.zeros(n_eq), np.tile(self.ubg_pt, n_pts)])
-        nlp = {"x": self.w, "f": -self.P, "g": ca.vertcat(*g)}
-        opts = dict(self.opts)
+        g, derivatives = self._functions(extra)
+        nlp = {"x": self.w, "f": -self.P, "g": g}
         args = {"x0": w0, "lbg": lbg, "ubg": ubg}
-        if lam is not None:
+        if lam is None:
+            # a cold start: the barrier parameter by IPOPT's adaptive rule (Nocedal,
+            # Waechter and Waltz 2009) instead of the monotone decrease, half the
+            # iterations (the bound 109 -> 83, kernel rays from rest 163 -> 81)
+            start = {"ipopt.mu_strategy": "adaptive"}
+        else:
             lam_g = np.zeros(len(lbg))
             lam_g[: len(lam[1])] = lam[1]
             args.update(lam_x0=lam[0], lam_g0=lam_g)
-            warm = {
+            # a refinement round (or a neighbour's solution): the barrier near its end,
+            # decreased monotonically (adaptive here moved a 30-interval kernel ray to
+            # a 0.4 % lower optimum)
+            start = {
                 "ipopt.warm_start_init_point": "yes",
                 "ipopt.mu_init": 1e-6,
                 "ipopt.warm_start_bound_push": 1e-9,
                 "ipopt.warm_start_mult_bound_push": 1e-9,
+                "ipopt.mu_strategy": "monotone",
             }
-            opts = {**warm, **opts}  # the caller's ipopt_options win over these defaults
+        # the caller's ipopt_options win over these defaults
+        opts = {**derivatives, **self.opts, **start, **self.user_opts}
         solver = ca.nlpsol("bound", "ipopt", nlp, opts)
         sol = solver(**args)
         lam_out = (np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel())
@@ -607,6 +662,76 @@ def _initial_guess(model, d, free, warm_start, impulse_Ns, v_unit):
 # --------------------------------------------------------------------------------------
 # Open-loop replay
 # --------------------------------------------------------------------------------------
+_POINT_DERIVATIVES: dict = {}
+
+
+def _point_derivatives(path_fn, nf, degree, h, S) -> dict:
+    """The rows ``g(w_k, s)`` of one constraint point at local time ``s`` of an
+    interval with variables ``w_k``, their Jacobian and the upper triangle of
+    ``d2(lam^T g)/dw_k^2`` (nonzeros as vectors, their patterns beside), compiled
+    (``-O0``: these functions run about a hundred times per solve, so compiling
+    longer would cost more than it saves); cached by the functions themselves."""
+    wk, s, Sd = ca.SX.sym("w", (degree + 1) * nf), ca.SX.sym("s"), ca.DM(S)
+    parts = [wk[i * nf : (i + 1) * nf] for i in range(degree + 1)]
+    q, v, a = poly(parts[0], parts[1], parts[2:], h, s)
+    g = path_fn(ca.mtimes(Sd, q), ca.mtimes(Sd, v), ca.mtimes(Sd, a))
+    key = ca.Function("g", [wk, s], [g]).serialize()
+    if key not in _POINT_DERIVATIVES:
+        lam = ca.SX.sym("lam", g.size1())
+        J = ca.jacobian(g, wk)
+        H = ca.triu(ca.hessian(ca.dot(lam, g), wk)[0])
+        jv, hv = ca.vertcat(*J.nonzeros()), ca.vertcat(*H.nonzeros())
+        _POINT_DERIVATIVES[key] = {
+            "g": compile_function("point_g", [wk, s], [g], ["w", "s"], ["g"], "-O0"),
+            "jac": compile_function("point_jac", [wk, s], [jv], ["w", "s"], ["jac"], "-O0"),
+            "hess": compile_function(
+                "point_hess", [wk, lam, s], [hv], ["w", "lam", "s"], ["hess"], "-O0"
+            ),
+            "jac_sparsity": J.sparsity(),
+            "hess_sparsity": H.sparsity(),
+        }
+    return _POINT_DERIVATIVES[key]
+
+
+def _csc_order(rows, cols, nrow, ncol):
+    """The CSC pattern of the (row, col) pairs and, for each stored entry, the
+    positions of the pairs that land on it (a sparse (nnz, pairs) sum matrix)."""
+    import scipy.sparse as sp
+
+    rows, cols = np.asarray(rows), np.asarray(cols)
+    pattern = sp.csc_matrix((np.ones(len(rows)), (rows, cols)), shape=(nrow, ncol))
+    pattern.sum_duplicates()
+    pattern.sort_indices()
+    sparsity = ca.Sparsity(nrow, ncol, pattern.indptr.tolist(), pattern.indices.tolist())
+    # stored entry of each pair: its column's first entry + its row's rank in the column
+    lookup = sp.csc_matrix(
+        (np.arange(pattern.nnz) + 1, pattern.indices, pattern.indptr), shape=(nrow, ncol)
+    )
+    entry = np.asarray(lookup[rows, cols]).ravel() - 1
+    return sparsity, entry
+
+
+def _scatter(values, rows, cols, nrow, ncol):
+    """The sparse (nrow, ncol) MX with ``values[i]`` at ``(rows[i], cols[i])`` (no
+    two pairs alike)."""
+    sparsity, entry = _csc_order(rows, cols, nrow, ncol)
+    perm = np.empty(len(entry), dtype=int)
+    perm[entry] = np.arange(len(entry))
+    return ca.MX(sparsity, values[perm.tolist()])
+
+
+def _assemble(values, rows, cols, n):
+    """The sparse (n, n) MX that sums ``values[i]`` into ``(rows[i], cols[i])``."""
+    import scipy.sparse as sp
+
+    sparsity, entry = _csc_order(rows, cols, n, n)
+    A = sp.csc_matrix(
+        (np.ones(len(entry)), (entry, np.arange(len(entry)))), shape=(sparsity.nnz(), len(entry))
+    )
+    A_dm = ca.DM(ca.Sparsity(A.shape[0], A.shape[1], A.indptr.tolist(), A.indices.tolist()), A.data)
+    return ca.MX(sparsity, ca.mtimes(A_dm, values))
+
+
 class TorqueReplay:
     """A sampled controller that plays back a :class:`BoundResult`'s torque history,
     open loop: on each period it holds the mean of the optimal ``tau(t)`` over that

@@ -316,8 +316,11 @@ _SPREAD = 0.1  # the moved start's share falls to zero over this fraction of the
 # re-walks most of the central path (92 iterations against 15 on the push slice's
 # ray 1 from ray 0, 120 intervals; docs/atlas.md, Speed).
 # A neighbour far from this ray's optimum (push 100 -> 110 deg: s from 3.1 to 7.4) took
-# 376 iterations warm, 24 cold: past 100 iterations the warm start is given up.
-WARM_IPOPT_OPTIONS = {"ipopt.mu_init": 1e-8, "ipopt.max_iter": 100}
+# 376 iterations warm, 24 cold: past 40 iterations the warm start is given up (the warm
+# rays of the push slice that succeed take 15-39, two 51 and 59; a cold ray 60-130).
+# IPOPT's adaptive barrier rule here too: push 90 deg from 80 took 38 iterations against
+# 61 monotone, 100 from 90 92 against 103.
+WARM_IPOPT_OPTIONS = {"ipopt.mu_init": 1e-8, "ipopt.max_iter": 40, "ipopt.mu_strategy": "adaptive"}
 _PROGRAM_KEYS = (
     "foot_m",
     "friction",
@@ -377,14 +380,30 @@ def kernel_rays(model, directions, **kw) -> list[KernelResult]:
     (docs/atlas.md, Speed).  Deterministic: the same directions give the same results."""
     out: list[KernelResult] = []
     first = kw.pop("warm_start", None)
-    prev = None
+    solved: list[KernelResult] = []
     for d in directions:
+        prev = solved[-1] if solved else None
         near = prev is not None and _near(prev.direction, d)
-        res = kernel_ray(model, d, warm_start=prev if near else first, **kw)
+        res = kernel_ray(model, d, warm_start=prev if near and not _steep(solved) else first, **kw)
         out.append(res)
         if res.success:
-            prev = res
+            solved.append(res)
     return out
+
+
+STEEP_RATIO = 1.5
+
+
+def _steep(solved: list[KernelResult]) -> bool:
+    """Did ``s`` change by more than ``STEEP_RATIO`` (either way) between the last two
+    rays solved?  Then the kernel's boundary turns fast here and the next ray starts
+    cold: on the push slice's long direction (s = 0.87, 1.35, 3.15, 7.44, 1.82 at 80 to
+    120 deg) a neighbour's solution is far from the ray's optimum, and the warm start
+    failed after its 40 iterations on three of those rays (docs/atlas.md, Speed)."""
+    if len(solved) < 2:
+        return False
+    a, b = solved[-2].scale, solved[-1].scale
+    return max(a, b) > STEEP_RATIO * min(a, b)
 
 
 NEAR_RAD = math.radians(30.0)

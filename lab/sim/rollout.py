@@ -54,12 +54,16 @@ def jit_enabled() -> bool:
     return shutil.which(os.environ.get("CC", "gcc")) is not None
 
 
-def compile_function(name, inputs, outputs, in_names, out_names) -> ca.Function:
+def compile_function(
+    name, inputs, outputs, in_names, out_names, optimize: str = "-O2"
+) -> ca.Function:
     """A Function with common subexpressions shared (4x fewer instructions for the
-    CoP regulator's step) and, where available, compiled to C."""
+    CoP regulator's step) and, where available, compiled to C with the C compiler's
+    ``optimize`` flag (``"-O0"`` where compiling would take longer than it saves: the
+    bound's large derivative functions)."""
     opts = {"cse": True}
     if jit_enabled():
-        opts.update(jit=True, compiler="shell", jit_options={"flags": ["-O2"], "verbose": False})
+        opts.update(jit=True, compiler="shell", jit_options={"flags": [optimize], "verbose": False})
     return ca.Function(name, inputs, outputs, in_names, out_names, opts)
 
 
