@@ -152,18 +152,23 @@ def write_atlas(spec, table, cover, stats, folder: Path) -> Path:
 
 
 def plot_slice(part: pd.DataFrame, slice_name: str, path: Path, dense=None) -> None:
-    """Every region of one slice as a closed polar curve in its scaled coordinates; the
-    references from ``dense = (angles, {name: s})`` where given (smooth curves)."""
+    """One slice in two panels: left, every region as a closed polar curve in the slice's
+    scaled coordinates; right, the same rays as ``s`` against the ray's angle on a
+    logarithmic axis, where the regions near the origin (every controller's, on the push
+    slice's long thin kernel) and the spikes of the kernel's long direction can both be
+    read.  The references from ``dense = (angles, {name: s})`` where given (smooth
+    curves)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 6.0))
+    fig, (ax, axr) = plt.subplots(1, 2, figsize=(11.5, 5.4), width_ratios=[1.0, 1.15])
     kern = part[part["controller"] == "kernel"]
     lim = 1.15 * float(np.nanmax(kern["scale"])) if len(kern) else 1.0
     order = ["kernel", "hip-locked kernel", "LIP capture region"]
     names = order + [n for n in dict.fromkeys(part["controller"]) if n not in order]
+    positive = []
     for name in names:
         g = part[part["controller"] == name].sort_values("angle_rad")
         th, s = g["angle_rad"].to_numpy(), g["scale"].to_numpy(dtype=float)
@@ -173,12 +178,18 @@ def plot_slice(part: pd.DataFrame, slice_name: str, path: Path, dense=None) -> N
             continue
         s = np.minimum(s, 3 * lim)  # an unbounded strip (the LIP) is cut off-plot
         x, y = s * np.cos(th), s * np.sin(th)
-        if len(x) and not (name == "hip-locked kernel" and slice_name == "push"):
+        points_only = name == "hip-locked kernel" and slice_name == "push"
+        if len(x) and not points_only:
             x, y = np.append(x, x[0]), np.append(y, y[0])
         style = dict(STYLES.get(name, dict(color="0.3", lw=1.0, ls=":")))
-        if name == "hip-locked kernel" and slice_name == "push":
+        if points_only:
             style.update(marker="X", ms=9, ls="none")  # the hip locked: only v_hip = 0
         ax.plot(x, y, label=name, **style)
+        deg, sr = np.degrees(th), np.where(s > 0, s, np.nan)
+        if len(deg) and not points_only and deg[-1] < deg[0] + 360.0 - 1e-9:
+            deg, sr = np.append(deg, deg[0] + 360.0), np.append(sr, sr[0])  # the circle closed
+        axr.plot(deg, sr, label=name, **style)
+        positive.extend(s[np.isfinite(s) & (s > 0)])
     ax.set_xlim(-lim, lim)
     ax.set_ylim(-lim, lim)
     ax.set_aspect("equal")
@@ -186,10 +197,21 @@ def plot_slice(part: pd.DataFrame, slice_name: str, path: Path, dense=None) -> N
     ax.axvline(0, color="0.85", lw=0.6, zorder=0)
     ax.set_xlabel(AXES[slice_name][0])
     ax.set_ylabel(AXES[slice_name][1])
-    ax.set_title(f"atlas, {slice_name} slice: where each strategy stops")
-    ax.legend(fontsize=7, loc="upper right", framealpha=0.9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=140)
+    ax.set_title(f"{slice_name} slice: the regions")
+    axr.set_yscale("log")
+    if positive:
+        axr.set_ylim(0.8 * min(positive), 1.25 * min(max(positive), 3 * lim))
+    axr.set_xlim(0, 360)
+    axr.set_xticks(np.arange(0, 361, 45))
+    axr.grid(True, which="both", color="0.9", lw=0.5)
+    axr.set_xlabel("ray angle [deg] (0: along the first axis, 90: along the second)")
+    axr.set_ylabel("largest recoverable s along the ray (log)")
+    axr.set_title("every ray: where each strategy stops")
+    handles, labels = axr.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(8, len(labels)), fontsize=8)
+    fig.suptitle(f"atlas, {slice_name} slice")
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    fig.savefig(path, dpi=130)
     plt.close(fig)
 
 
