@@ -180,9 +180,9 @@ def test_a_ray_warm_started_from_its_neighbour_finds_the_cold_rays_scale(fig4, s
 
     40 intervals: on the coarsest grids the program has local optima a few tenths of a
     percent apart, and IPOPT's adaptive and monotone barrier rules reach different ones
-    from rest (push 10 deg on 30 intervals: 0.38329 against 0.38479; lean 50 deg on 60:
-    1.15677 against 1.15505); on 40 both give the same optimum to 1e-15 on both rays,
-    and on the atlas's 120 they agree to 2.4e-6 on all 72 rays (docs/atlas.md, Speed)."""
+    from rest (push 10 deg on 30 intervals: 0.38329 adaptive against 0.38479 monotone;
+    lean 50 deg on 60: 1.15674 against 1.15505); on 40 they agree to 1.1e-4 and 2e-7 on
+    these two rays, and on the atlas's 120 to 3.4e-6 on all 72 rays (docs/atlas.md)."""
     step = 2 * math.pi / 36  # the atlas's neighbouring rays
     prev = kernel_ray(fig4, slice_direction(fig4, slice_name, angle), intervals=40)
     d = slice_direction(fig4, slice_name, angle + step)

@@ -598,25 +598,22 @@ class _Problem:
         g, derivatives = self._functions(extra)
         nlp = {"x": self.w, "f": -self.P, "g": g}
         args = {"x0": w0, "lbg": lbg, "ubg": ubg}
-        if lam is None:
-            # a cold start: the barrier parameter by IPOPT's adaptive rule (Nocedal,
-            # Waechter and Waltz 2009) instead of the monotone decrease, half the
-            # iterations (the bound 109 -> 83, kernel rays from rest 163 -> 81)
-            start = {"ipopt.mu_strategy": "adaptive"}
-        else:
+        # the barrier parameter by IPOPT's adaptive rule (Nocedal, Waechter and Waltz
+        # 2009) instead of the monotone decrease: the bound 109 -> 83 iterations, a
+        # kernel ray from rest with its refinement round 163 -> 81 (docs/bound.md)
+        start = {"ipopt.mu_strategy": "adaptive"}
+        if lam is not None:  # a refinement round, or a neighbour's solution
             lam_g = np.zeros(len(lbg))
             lam_g[: len(lam[1])] = lam[1]
             args.update(lam_x0=lam[0], lam_g0=lam_g)
-            # a refinement round (or a neighbour's solution): the barrier near its end,
-            # decreased monotonically (adaptive here moved a 30-interval kernel ray to
-            # a 0.4 % lower optimum)
-            start = {
-                "ipopt.warm_start_init_point": "yes",
-                "ipopt.mu_init": 1e-6,
-                "ipopt.warm_start_bound_push": 1e-9,
-                "ipopt.warm_start_mult_bound_push": 1e-9,
-                "ipopt.mu_strategy": "monotone",
-            }
+            start.update(
+                {
+                    "ipopt.warm_start_init_point": "yes",
+                    "ipopt.mu_init": 1e-6,
+                    "ipopt.warm_start_bound_push": 1e-9,
+                    "ipopt.warm_start_mult_bound_push": 1e-9,
+                }
+            )
         # the caller's ipopt_options win over these defaults
         opts = {**derivatives, **self.opts, **start, **self.user_opts}
         solver = ca.nlpsol("bound", "ipopt", nlp, opts)

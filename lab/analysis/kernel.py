@@ -318,9 +318,9 @@ _SPREAD = 0.1  # the moved start's share falls to zero over this fraction of the
 # A neighbour far from this ray's optimum (push 100 -> 110 deg: s from 3.1 to 7.4) took
 # 376 iterations warm, 24 cold: past 40 iterations the warm start is given up (the warm
 # rays of the push slice that succeed take 15-39, two 51 and 59; a cold ray 60-130).
-# IPOPT's adaptive barrier rule here too: push 90 deg from 80 took 38 iterations against
-# 61 monotone, 100 from 90 92 against 103.
-WARM_IPOPT_OPTIONS = {"ipopt.mu_init": 1e-8, "ipopt.max_iter": 40, "ipopt.mu_strategy": "adaptive"}
+# (IPOPT's adaptive barrier rule, the program's default: push 90 deg from 80 took 38
+# iterations against 61 monotone, 100 from 90 92 against 103.)
+WARM_IPOPT_OPTIONS = {"ipopt.mu_init": 1e-8, "ipopt.max_iter": 40}
 _PROGRAM_KEYS = (
     "foot_m",
     "friction",
@@ -374,21 +374,25 @@ def _moved(w, warm_start, dvec, d, free, n) -> np.ndarray:
 
 def kernel_rays(model, directions, **kw) -> list[KernelResult]:
     """:func:`kernel_ray` along each of ``directions`` in order, each ray warm-started
-    from the last ray solved successfully before it if that one is near (:func:`_near`;
-    otherwise, and for the first ray, as ``kw``'s ``warm_start`` says):
-    neighbouring rays of a slice in 15-31 IPOPT iterations instead of 170-320
-    (docs/atlas.md, Speed).  Deterministic: the same directions give the same results."""
-    out: list[KernelResult] = []
+    from the last ray solved successfully before it if that one is near (:func:`_near`)
+    and ``s`` did not turn steeply there (:func:`_steep`); otherwise, and for the first
+    ray, as ``kw``'s ``warm_start`` says: neighbouring rays of a slice in 15-60 IPOPT
+    iterations instead of 80-140 (docs/atlas.md, Speed).  Deterministic: the same
+    directions give the same results."""
+    return list(iter_kernel_rays(model, directions, **kw))
+
+
+def iter_kernel_rays(model, directions, **kw):
+    """:func:`kernel_rays` one ray at a time (a generator: the benchmark times each)."""
     first = kw.pop("warm_start", None)
     solved: list[KernelResult] = []
     for d in directions:
         prev = solved[-1] if solved else None
         near = prev is not None and _near(prev.direction, d)
         res = kernel_ray(model, d, warm_start=prev if near and not _steep(solved) else first, **kw)
-        out.append(res)
+        yield res
         if res.success:
             solved.append(res)
-    return out
 
 
 STEEP_RATIO = 1.5

@@ -5,36 +5,48 @@ from __future__ import annotations
 
 import math
 
-from lab.analysis.kernel import SLICES, kernel_ray, slice_direction
+from lab.analysis.kernel import SLICES, iter_kernel_rays, kernel_ray, slice_direction
 from lab.cli.bound import add_program_arguments, program_kwargs
 from lab.core.models import make_model, parse_model
 
 
 def bench_neighbours(model, slice_name: str, rays: int, count: int, **kw) -> list[str]:
-    """Time ``count`` neighbouring rays of ``rays`` over the circle, each warm-started
-    from the previous ray's solution (the first one cold); nothing asserted, printed.
-    The load average is printed beside (the machine may be shared)."""
+    """Time the first ``count`` of ``rays`` rays over the circle as the atlas solves them
+    (:func:`lab.analysis.kernel.iter_kernel_rays`: each from its neighbour where that
+    is near and ``s`` did not turn steeply, the first one cold); nothing asserted,
+    printed, CPU time beside wall time and the load average (the machine may be
+    shared), then the median and the largest CPU time of the warm-started rays."""
     import os
     import time
+
+    import numpy as np
 
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
     lines = [f"kernel rays, {slice_name} slice, {rays} rays over the circle, {kw}"]
     lines.append(f"  load average {load} on {os.cpu_count()} cores")
-    prev = None
-    for i in range(count):
-        angle = 2 * math.pi * i / rays
-        t0, c0 = time.perf_counter(), time.process_time()
-        res = kernel_ray(model, slice_direction(model, slice_name, angle), warm_start=prev, **kw)
+    dirs = [slice_direction(model, slice_name, 2 * math.pi * i / rays) for i in range(count)]
+    warm_cpu, all_cpu = [], []
+    t0, c0 = time.perf_counter(), time.process_time()
+    for i, res in enumerate(iter_kernel_rays(model, dirs, **kw)):
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-        start = "cold" if prev is None else f"warm: {res.options['start']}"
+        start = res.options["start"]
+        all_cpu.append(cpu)
+        if start != "rest":
+            warm_cpu.append(cpu)
         lines.append(
-            f"  ray {i:2d} at {math.degrees(angle):5.1f} deg: s = {res.scale:.4f}, "
+            f"  ray {i:2d} at {360 * i / rays:5.1f} deg: s = {res.scale:.4f}, "
             f"{wall:5.2f} s wall, {cpu:5.2f} s CPU ({start}), {res.iterations} iterations, "
             f"{res.status}"
         )
-        prev = res
+        t0, c0 = time.perf_counter(), time.process_time()
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
     lines.append(f"  load average {load}")
+    if warm_cpu:
+        lines.append(
+            f"  warm-started rays: {len(warm_cpu)} of {count}, CPU median "
+            f"{np.median(warm_cpu):.2f} s, max {max(warm_cpu):.2f} s; every ray: max "
+            f"{max(all_cpu):.2f} s"
+        )
     return lines
 
 
