@@ -520,8 +520,17 @@ class RealTimeNMPC(SampledController):
             opts = dict(osqp={"max_iter": 40 * int(qp_max_iter), "verbose": False, "polish": True})
         opts["error_on_fail"] = False
         self._qp = ca.conic("nmpc_rt_qp", qp_solver, qp, opts)
+        self._qp_defaults = [ca.DM()] * (self._qp.n_in() - 7)  # x0, lam_x0, lam_a0, q, p
         self.reset(np.zeros(nx))
         self.plan(np.zeros(nx))  # the solver's first call allocates (~20 ms): not in a trial
+        # CasADi builds the stats dict (and a keyword call's result dict) with
+        # PyDict_SetItemString, which interns each key; a key no object holds dies
+        # with the dict and leaves a dummy entry in Python's table of interned
+        # strings.  At 12 such entries a QP (10 stats keys, 2 of the result's) the
+        # table filled up and was rebuilt inside a sample: a 3.8 MB malloc and ~940
+        # first-touch page faults, 5-9 ms (sample 707 of a process's first 25 N s
+        # trial).  Held here, the keys stay interned and a sample interns nothing.
+        self._stats_held = self._qp.stats()
 
     # --- helpers ---------------------------------------------------------------------
     def states(self, z=None) -> np.ndarray:
@@ -651,14 +660,16 @@ class RealTimeNMPC(SampledController):
     def _sqp_step(self, z: np.ndarray, x0: np.ndarray):
         grad, a, lba, uba, lbx, ubx = self._qp_data(z, x0)
         try:
-            sol = self._qp(h=self._H, g=grad, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+            # positional: the outputs come back as a tuple, not as a dict whose keys
+            # CasADi would intern anew on every call (see _stats_held)
+            x_qp = self._qp(self._H, grad, a, lba, uba, lbx, ubx, *self._qp_defaults)[0]
             stats = self._qp.stats()
         except RuntimeError:
             return None, False, -1
-        dz = np.asarray(sol["x"]).ravel()
+        dz = np.asarray(x_qp).ravel()
         # a back-end's own success flag is not trusted alone (fatrop's said success
         # with a wrong step): the step must meet the QP's constraints
-        viol = float(self._violation(a, sol["x"], lba, uba, lbx, ubx))
+        viol = float(self._violation(a, x_qp, lba, uba, lbx, ubx))
         ok = bool(stats.get("success", False)) and np.isfinite(dz).all()
         ok = ok and viol <= QP_FEASIBILITY_TOL
         it = int(stats.get("iter_count", -1))

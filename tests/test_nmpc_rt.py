@@ -10,6 +10,8 @@ upright rest, where zero torque is an equilibrium.
 
 from __future__ import annotations
 
+import sys
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -281,9 +283,9 @@ def test_a_wrong_qp_step_is_not_accepted(model):
     real = c._qp
 
     class Wrong:
-        def __call__(self, **qp):
-            sol = real(**qp)
-            return {"x": sol["x"] + 1.0}  # one scaled unit off in every variable
+        def __call__(self, *qp):
+            x, *rest = real(*qp)
+            return (x + 1.0, *rest)  # one scaled unit off in every variable
 
         def stats(self):
             return {"success": True, "iter_count": 1}
@@ -292,3 +294,18 @@ def test_a_wrong_qp_step_is_not_accepted(model):
     cmd = c.control(0.0, after_impulse(model, 10.0))
     assert cmd.info["solver_ok"] == 0.0 and cmd.info["fallback"] == 1.0
     assert np.isfinite(cmd.u).all()
+
+
+def test_a_sample_interns_no_new_string(model):
+    """CasADi interns the keys of each stats dict it builds; a key held by nothing
+    else leaves a dead entry in CPython's table of interned strings, which filled up
+    and was rebuilt inside a sample (a 3.8 MB allocation and its page faults: 5-9 ms,
+    an overrun).  After a sample, every key of the QP's stats is held beyond the
+    stats dict (CPython's reference count: the dict, the loop variable, the argument
+    and a holder)."""
+    c = controllers.make("nmpc_rt", model, delay_periods=1)
+    c.control(0.0, after_impulse(model, 10.0))
+    stats = c._qp.stats()
+    assert "iter_count" in stats and "success" in stats
+    for key in stats:
+        assert sys.getrefcount(key) >= 4, key
