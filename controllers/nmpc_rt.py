@@ -325,6 +325,46 @@ def stage_functions(model, h, steps):
     )
 
 
+class Buffered:
+    """A CasADi Function evaluated in place (``casadi.FunctionBuffer``): each input and
+    output is a numpy array of its nonzeros (column-major), bound once, so a call
+    converts and allocates nothing.  ``args`` may pass arrays to bind instead of new
+    ones (another Buffered's outputs: the QP reads the QP data where they are
+    written).  Every input and output is bound: CasADi's HPIPM interface crashes on an
+    unbound one.  ``rebind``: bind the pointers anew before every call (a conic clears
+    its result pointers while it evaluates: bound once, HPIPM's step was written on
+    the first call only).  A failing evaluation raises ``RuntimeError`` as a call
+    does."""
+
+    def __init__(self, fn: ca.Function, args: dict | None = None, rebind: bool = False):
+        self.fn = fn
+        self._buf, self._eval = fn.buffer()
+        args = args or {}
+        self.args = [args[i] if i in args else np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self.res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        for i, a in enumerate(self.args):
+            if a.dtype != np.float64 or not a.flags.c_contiguous or a.size != fn.nnz_in(i):
+                raise ValueError(f"input {i} of {fn.name()}: {fn.nnz_in(i)} contiguous doubles")
+        self._views = [memoryview(a) for a in self.args], [memoryview(r) for r in self.res]
+        self._rebind = bool(rebind)
+        self._bind()
+
+    def _bind(self) -> None:
+        set_arg, set_res = self._buf.set_arg, self._buf.set_res
+        for i, v in enumerate(self._views[0]):
+            set_arg(i, v)
+        for i, v in enumerate(self._views[1]):
+            set_res(i, v)
+
+    def __call__(self) -> None:
+        if self._rebind:
+            self._bind()
+        self._eval()
+
+    def stats(self) -> dict:
+        return self._buf.stats()
+
+
 @register("nmpc_rt")
 class RealTimeNMPC(SampledController):
     """Real-time-iteration nonlinear MPC (see the module docstring)."""
@@ -520,7 +560,18 @@ class RealTimeNMPC(SampledController):
             opts = dict(osqp={"max_iter": 40 * int(qp_max_iter), "verbose": False, "polish": True})
         opts["error_on_fail"] = False
         self._qp = ca.conic("nmpc_rt_qp", qp_solver, qp, opts)
-        self._qp_defaults = [ca.DM()] * (self._qp.n_in() - 7)  # x0, lam_x0, lam_a0, q, p
+        # the per-sample calls, in place: z, x0 -> QP data -> the QP (its step in
+        # self._dz) -> the step's violation; the prediction, the clamp
+        self._shift_maps = {}
+        self._qd = Buffered(self._qp_data)
+        H_nz = np.asarray(self._H.nonzeros(), dtype=float)
+        qp_args = {0: H_nz, **{1 + i: r for i, r in enumerate(self._qd.res)}}
+        self._qpb = Buffered(self._qp, qp_args, rebind=True)
+        self._dz = self._qpb.res[0]
+        grad, a, lba, uba, lbx, ubx = self._qd.res
+        self._viol = Buffered(self._violation, dict(enumerate((a, self._dz, lba, uba, lbx, ubx))))
+        self._stepb = Buffered(self._step)
+        self._clampb = Buffered(self._clamp)
         self.reset(np.zeros(nx))
         self.plan(np.zeros(nx))  # the solver's first call allocates (~20 ms): not in a trial
         # CasADi builds the stats dict (and a keyword call's result dict) with
@@ -530,7 +581,7 @@ class RealTimeNMPC(SampledController):
         # table filled up and was rebuilt inside a sample: a 3.8 MB malloc and ~940
         # first-touch page faults, 5-9 ms (sample 707 of a process's first 25 N s
         # trial).  Held here, the keys stay interned and a sample interns nothing.
-        self._stats_held = self._qp.stats()
+        self._stats_held = self._qpb.stats()
 
     # --- helpers ---------------------------------------------------------------------
     def states(self, z=None) -> np.ndarray:
@@ -548,27 +599,43 @@ class RealTimeNMPC(SampledController):
         z = self._z if z is None else z
         return z[self._u_idx[:, self._n :]] * SLACK_SCALE
 
+    def _shift_map(self, dt: float):
+        """The index arithmetic of :meth:`_shift` for ``dt`` (cached: each sample shifts
+        by one period): for the new node times, the interval ``j`` that holds each,
+        the time from its start and its length, which lie at or past the horizon;
+        which new intervals start inside the old horizon and the old interval whose
+        torque each of them holds."""
+        key = float(dt)
+        if key not in self._shift_maps:
+            t, N = self.t_nodes, len(self.h)
+            t_new = t + key
+            j = np.clip(np.searchsorted(t, t_new, side="right") - 1, 0, N - 1)
+            k = np.searchsorted(t, t_new[:-1] + 1e-12, side="right") - 1
+            inside = k < N
+            self._shift_maps[key] = (
+                j,
+                (t_new - t[j])[:, None],
+                (t[j + 1] - t[j])[:, None],
+                t_new >= t[-1],
+                k[inside],
+                inside,
+            )
+        return self._shift_maps[key]
+
     def _shift(self, z: np.ndarray, dt: float) -> np.ndarray:
         """The plan ``z`` moved ``dt`` later: states interpolated at the node times plus
-        ``dt``, torques held; past the horizon the last state held, with the terminal
-        LQR's torque at it."""
+        ``dt`` (``np.interp``'s arithmetic, vectorised), torques held; past the horizon
+        the last state held, with the terminal LQR's torque at it."""
+        j, w, span, beyond, k_in, inside = self._shift_map(dt)
         X, U = self.states(z), z[self._u_idx]
-        t_new = self.t_nodes + dt
-        T = self.t_nodes[-1]
-        Xn = np.empty_like(X)
-        for j in range(self.nx):
-            Xn[:, j] = np.interp(t_new, self.t_nodes, X[:, j])
-        beyond = t_new > T
-        if beyond.any():
-            Xn[beyond] = X[-1]
-        k = np.searchsorted(self.t_nodes, t_new[:-1] + 1e-12, side="right") - 1
+        Xn = (X[j + 1] - X[j]) / span * w + X[j]
+        Xn[beyond] = X[-1]
         Un = np.empty_like(U)
-        inside = k < len(self.h)
-        Un[inside] = U[k[inside]]
-        u_lqr = -self.K_term @ X[-1]
-        Un[~inside, : self._n] = u_lqr / TORQUE_SCALE_NM
-        Un[~inside, self._n :] = 0.0
-        Un[:, self._n :] = np.maximum(Un[:, self._n :], 0.0)
+        Un[inside] = U[k_in]
+        if not inside.all():
+            Un[~inside, : self._n] = (-self.K_term @ X[-1]) / TORQUE_SCALE_NM
+            Un[~inside, self._n :] = 0.0
+        np.maximum(Un[:, self._n :], 0.0, out=Un[:, self._n :])
         out = np.empty_like(z)
         out[self._x_idx] = Xn
         out[self._u_idx] = Un
@@ -658,22 +725,28 @@ class RealTimeNMPC(SampledController):
         )
 
     def _sqp_step(self, z: np.ndarray, x0: np.ndarray):
-        grad, a, lba, uba, lbx, ubx = self._qp_data(z, x0)
+        """One Gauss-Newton step about ``z`` for the state ``x0``: ``(dz, ok, QP
+        iterations)`` (``dz`` None and iterations -1 if the back-end raised)."""
+        self._qd.args[0][:] = z
+        self._qd.args[1][:] = x0
         try:
-            # positional: the outputs come back as a tuple, not as a dict whose keys
-            # CasADi would intern anew on every call (see _stats_held)
-            x_qp = self._qp(self._H, grad, a, lba, uba, lbx, ubx, *self._qp_defaults)[0]
-            stats = self._qp.stats()
+            self._qd()
+            ok, it = self._solve_qp()
         except RuntimeError:
             return None, False, -1
-        dz = np.asarray(x_qp).ravel()
+        dz = self._dz.copy()
         # a back-end's own success flag is not trusted alone (fatrop's said success
         # with a wrong step): the step must meet the QP's constraints
-        viol = float(self._violation(a, x_qp, lba, uba, lbx, ubx))
-        ok = bool(stats.get("success", False)) and np.isfinite(dz).all()
-        ok = ok and viol <= QP_FEASIBILITY_TOL
-        it = int(stats.get("iter_count", -1))
-        return dz, ok, it
+        self._viol()
+        ok = ok and np.isfinite(dz).all() and self._viol.res[0][0] <= QP_FEASIBILITY_TOL
+        return dz, bool(ok), it
+
+    def _solve_qp(self):
+        """The QP of the bound QP data, its step into ``self._dz``: ``(the back-end's
+        success flag, its iteration count or -1)``."""
+        self._qpb()
+        stats = self._qpb.stats()
+        return bool(stats.get("success", False)), int(stats.get("iter_count", -1))
 
     def plan(self, x, iterations: int | None = None, z0=None):
         """Run ``iterations`` (default ``sqp_iterations``) Gauss-Newton SQP steps from
@@ -696,19 +769,26 @@ class RealTimeNMPC(SampledController):
 
     def _hold(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """The state one control period on, ``tau`` held (RK4 in ``max_step_s`` steps)."""
-        dt = self.period_s / self._hold_steps
+        b = self._stepb
+        b.args[0][:] = x
+        b.args[1][:] = tau
+        b.args[2][0] = self.period_s / self._hold_steps
         for _ in range(self._hold_steps):
-            x = np.asarray(self._step(x, tau, dt)[0]).ravel()
-        return x
+            b()
+            b.args[0][:] = b.res[0]
+        return b.res[0].copy()
 
     def clamp(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """The applied torque: hip clipped, ankle in the exact Eq. (5) range at ``x`` and
         at the state one hold ahead (one compiled call; :meth:`clamp_reference` is the
         same in Python)."""
         lo_f, hi_f = self.foot_m[0] + self.clamp_margin_m, self.foot_m[1] - self.clamp_margin_m
-        dt = self.period_s / self._hold_steps
-        u = self._clamp(x, tau, lo_f, hi_f, self.torque_limit_Nm, dt)
-        return np.asarray(u).ravel()
+        b = self._clampb
+        for i, v in enumerate((x, tau, lo_f, hi_f, self.torque_limit_Nm)):
+            b.args[i][:] = v
+        b.args[5][0] = self.period_s / self._hold_steps
+        b()
+        return b.res[0].copy()
 
     def clamp_reference(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """:meth:`clamp` step by step in Python (the compiled one's oracle in the tests)."""

@@ -280,17 +280,14 @@ def test_a_wrong_qp_step_is_not_accepted(model):
     """A back-end that reports success with a step outside its QP's constraints (as
     CasADi's fatrop interface did) is a failed sample: the previous plan applies."""
     c = controllers.make("nmpc_rt", model)
-    real = c._qp
+    real = c._solve_qp
 
-    class Wrong:
-        def __call__(self, *qp):
-            x, *rest = real(*qp)
-            return (x + 1.0, *rest)  # one scaled unit off in every variable
+    def wrong():
+        real()
+        c._dz += 1.0  # one scaled unit off in every variable
+        return True, 1
 
-        def stats(self):
-            return {"success": True, "iter_count": 1}
-
-    c._qp = Wrong()
+    c._solve_qp = wrong
     cmd = c.control(0.0, after_impulse(model, 10.0))
     assert cmd.info["solver_ok"] == 0.0 and cmd.info["fallback"] == 1.0
     assert np.isfinite(cmd.u).all()
@@ -305,7 +302,55 @@ def test_a_sample_interns_no_new_string(model):
     and a holder)."""
     c = controllers.make("nmpc_rt", model, delay_periods=1)
     c.control(0.0, after_impulse(model, 10.0))
-    stats = c._qp.stats()
+    stats = c._qpb.stats()
     assert "iter_count" in stats and "success" in stats
     for key in stats:
         assert sys.getrefcount(key) >= 4, key
+
+
+def test_in_place_qp_steps_equal_plain_calls(model):
+    """The QP data and the QP run in place on bound buffers (``Buffered``); their steps
+    are those of CasADi's ordinary calls of the same Functions, on a sequence of states
+    (a conic bound once wrote its step on the first call only: later steps were the
+    first one)."""
+    c = controllers.make("nmpc_rt", model)
+    empty = ca.DM()
+    z = c._z.copy()
+    for p_Ns in (10.0, 0.0, 20.0, 5.0, 5.0):
+        x = after_impulse(model, p_Ns)
+        dz, ok, it = c._sqp_step(z, x)
+        assert ok
+        data = c._qp_data(z, x)
+        ref = c._qp(c._H, *data, *[empty] * (c._qp.n_in() - 7))[0]
+        assert it == c._qp.stats()["iter_count"]
+        np.testing.assert_array_equal(dz, np.asarray(ref).ravel())
+        z = z + dz
+
+
+@pytest.mark.parametrize("params", [{}, {"grid": "uniform", "intervals": 8}])
+def test_shift_interpolates_the_plan(model, params):
+    """The shifted plan, against np.interp column by column: states at the node times
+    plus the shift (the last state past the horizon), each new interval's torque the
+    one of the old interval holding its start, the terminal LQR past the horizon, the
+    slacks not negative."""
+    c = controllers.make("nmpc_rt", model, **params)
+    rng = np.random.default_rng(3)
+    t = c.t_nodes
+    n = model.nq
+    for dt in (c.period_s, 0.013, 0.4 * t[-1], 2 * t[-1]):
+        z = rng.normal(size=c.nz)
+        X, U = c.states(z), z[c._u_idx]
+        out = c._shift(z, dt)
+        X_ref = np.column_stack([np.interp(t + dt, t, X[:, j]) for j in range(c.nx)])
+        X_ref[t + dt > t[-1]] = X[-1]
+        np.testing.assert_allclose(c.states(out), X_ref, rtol=0, atol=1e-12)
+        U_out = out[c._u_idx]
+        for i in range(c.intervals):
+            start = t[i] + dt
+            if start < t[-1] - 1e-12:
+                k = int(np.searchsorted(t, start + 1e-12, side="right") - 1)
+                np.testing.assert_array_equal(U_out[i, :n], U[k, :n])
+                np.testing.assert_array_equal(U_out[i, n:], np.maximum(U[k, n:], 0.0))
+            else:
+                np.testing.assert_allclose(U_out[i, :n] * 100.0, -c.K_term @ X[-1], rtol=1e-12)
+                assert (U_out[i, n:] == 0.0).all()
