@@ -163,7 +163,7 @@ def solve_time_row(name: str, us, period_s: float, budget_s: float) -> str:
 # under one-period latency; a real-time controller adds its own rows here.
 REALTIME_ROWS: list[tuple[str, str, dict, int]] = [
     ("clqr (osqp, 1.0 s lookahead)", "clqr", {}, 3),
-    ("nmpc_rt (hpipm, 200 Hz, 2 SQP)", "nmpc_rt", {"delay_periods": 1}, 1),
+    ("nmpc_rt (hpipm, 2 SQP, 16 int.)", "nmpc_rt", {"delay_periods": 1, "intervals": 16}, 1),
     ("nmpc (offline planner, its plans)", "nmpc", {}, 1),
 ]
 
