@@ -97,7 +97,7 @@ import pandas as pd
 
 from lab.core.failure import FailureCriteria
 from lab.core.params import HIP_TORQUE_LIMIT_NM, check_foot, check_positive
-from lab.sim.rollout import compile_function
+from lab.trajopt.derivatives import assemble, point_derivatives, scatter
 from lab.trajopt.transcription import (
     Discretization,
     dense_check,
@@ -494,20 +494,9 @@ class _Problem:
     """The NLP of the module docstring on one grid; :meth:`solve` takes the extra
     constraint points as (interval, s) rows.
 
-    Derivatives.  Every path row at a point of interval ``k`` depends only on that
-    interval's own variables ``w_k = (q_k, v_k, c_k2, .., c_kp)`` (the polynomial is
-    linear in them), and the continuity rows and the objective are linear.  So the
-    constraint Jacobian is one small block per point, and the Lagrangian's Hessian is
-    block diagonal::
-
-        H = sum_points E_k^T  d2(lam_i^T g(w_k, s_i)) / dw_k^2  E_k
-
-    with ``E_k`` selecting ``w_k``.  :func:`_point_derivatives` writes the block of one
-    point (an SX function of ``w_k``, its multipliers and ``s``), compiled once per
-    model, constraints and grid and mapped over all points; IPOPT gets the assembled
-    ``jac_g`` and ``hess_lag``.  CasADi's own MX derivatives of the mapped rows are
-    the same matrices, evaluated about 20 times slower (one forward-over-reverse
-    sweep of the whole grid per colour of the Hessian).
+    IPOPT's ``jac_g`` and ``hess_lag`` are assembled point by point from the compiled
+    functions of one interval's variables (:mod:`lab.trajopt.derivatives`: the path
+    rows are local to an interval; the continuity rows and the objective are linear).
     """
 
     def __init__(self, model, d, S, v_unit, path_fn, lbg_pt, ubg_pt, ipopt_options, q_unit=None):
@@ -539,7 +528,7 @@ class _Problem:
         rows = [1 + base, 1 + nf * (N + 1) + base]
         rows += [1 + 2 * nf * (N + 1) + (j - 2) * nf * N + base for j in range(2, p + 1)]
         self._idx = np.concatenate(rows)[:, None] + nf * np.arange(N)[None, :]
-        self._deriv = _point_derivatives(path_fn, nf, p, h, S)
+        self._deriv = point_derivatives(path_fn, nf, p, h, S)
         self.opts = {
             "ipopt.print_level": 0,
             "ipopt.sb": "yes",
@@ -572,11 +561,11 @@ class _Problem:
         rows = np.asarray(jr)[None, :] + nr * np.arange(n_pt)[:, None]
         cols = idx.T[:, jc]
         jac_pts = ca.vec(D["jac"].map(n_pt)(W, s_row))
-        J = ca.vertcat(self._jac_eq, _scatter(jac_pts, rows.ravel(), cols.ravel(), nr * n_pt, n))
+        J = ca.vertcat(self._jac_eq, scatter(jac_pts, rows.ravel(), cols.ravel(), nr * n_pt, n))
         # Hessian: the points of one interval add up (a sparse sum matrix)
         hr, hc = D["hess_sparsity"].get_triplet()
         hess_pts = ca.vec(D["hess"].map(n_pt)(W, LAM, s_row))
-        H = _assemble(hess_pts, idx.T[:, hr].ravel(), idx.T[:, hc].ravel(), n)
+        H = assemble(hess_pts, idx.T[:, hr].ravel(), idx.T[:, hc].ravel(), n)
         jac_g = ca.Function("jac_g", [self.w, p], [g, J], ["x", "p"], ["g", "jac_g_x"])
         hess = ca.Function(
             "hess_lag",
@@ -659,76 +648,6 @@ def _initial_guess(model, d, free, warm_start, impulse_Ns, v_unit):
 # --------------------------------------------------------------------------------------
 # Open-loop replay
 # --------------------------------------------------------------------------------------
-_POINT_DERIVATIVES: dict = {}
-
-
-def _point_derivatives(path_fn, nf, degree, h, S) -> dict:
-    """The rows ``g(w_k, s)`` of one constraint point at local time ``s`` of an
-    interval with variables ``w_k``, their Jacobian and the upper triangle of
-    ``d2(lam^T g)/dw_k^2`` (nonzeros as vectors, their patterns beside), compiled
-    (``-O0``: these functions run about a hundred times per solve, so compiling
-    longer would cost more than it saves); cached by the functions themselves."""
-    wk, s, Sd = ca.SX.sym("w", (degree + 1) * nf), ca.SX.sym("s"), ca.DM(S)
-    parts = [wk[i * nf : (i + 1) * nf] for i in range(degree + 1)]
-    q, v, a = poly(parts[0], parts[1], parts[2:], h, s)
-    g = path_fn(ca.mtimes(Sd, q), ca.mtimes(Sd, v), ca.mtimes(Sd, a))
-    key = ca.Function("g", [wk, s], [g]).serialize()
-    if key not in _POINT_DERIVATIVES:
-        lam = ca.SX.sym("lam", g.size1())
-        J = ca.jacobian(g, wk)
-        H = ca.triu(ca.hessian(ca.dot(lam, g), wk)[0])
-        jv, hv = ca.vertcat(*J.nonzeros()), ca.vertcat(*H.nonzeros())
-        _POINT_DERIVATIVES[key] = {
-            "g": compile_function("point_g", [wk, s], [g], ["w", "s"], ["g"], "-O0"),
-            "jac": compile_function("point_jac", [wk, s], [jv], ["w", "s"], ["jac"], "-O0"),
-            "hess": compile_function(
-                "point_hess", [wk, lam, s], [hv], ["w", "lam", "s"], ["hess"], "-O0"
-            ),
-            "jac_sparsity": J.sparsity(),
-            "hess_sparsity": H.sparsity(),
-        }
-    return _POINT_DERIVATIVES[key]
-
-
-def _csc_order(rows, cols, nrow, ncol):
-    """The CSC pattern of the (row, col) pairs and, for each stored entry, the
-    positions of the pairs that land on it (a sparse (nnz, pairs) sum matrix)."""
-    import scipy.sparse as sp
-
-    rows, cols = np.asarray(rows), np.asarray(cols)
-    pattern = sp.csc_matrix((np.ones(len(rows)), (rows, cols)), shape=(nrow, ncol))
-    pattern.sum_duplicates()
-    pattern.sort_indices()
-    sparsity = ca.Sparsity(nrow, ncol, pattern.indptr.tolist(), pattern.indices.tolist())
-    # stored entry of each pair: its column's first entry + its row's rank in the column
-    lookup = sp.csc_matrix(
-        (np.arange(pattern.nnz) + 1, pattern.indices, pattern.indptr), shape=(nrow, ncol)
-    )
-    entry = np.asarray(lookup[rows, cols]).ravel() - 1
-    return sparsity, entry
-
-
-def _scatter(values, rows, cols, nrow, ncol):
-    """The sparse (nrow, ncol) MX with ``values[i]`` at ``(rows[i], cols[i])`` (no
-    two pairs alike)."""
-    sparsity, entry = _csc_order(rows, cols, nrow, ncol)
-    perm = np.empty(len(entry), dtype=int)
-    perm[entry] = np.arange(len(entry))
-    return ca.MX(sparsity, values[perm.tolist()])
-
-
-def _assemble(values, rows, cols, n):
-    """The sparse (n, n) MX that sums ``values[i]`` into ``(rows[i], cols[i])``."""
-    import scipy.sparse as sp
-
-    sparsity, entry = _csc_order(rows, cols, n, n)
-    A = sp.csc_matrix(
-        (np.ones(len(entry)), (entry, np.arange(len(entry)))), shape=(sparsity.nnz(), len(entry))
-    )
-    A_dm = ca.DM(ca.Sparsity(A.shape[0], A.shape[1], A.indptr.tolist(), A.indices.tolist()), A.data)
-    return ca.MX(sparsity, ca.mtimes(A_dm, values))
-
-
 class TorqueReplay:
     """A sampled controller that plays back a :class:`BoundResult`'s torque history,
     open loop: on each period it holds the mean of the optimal ``tau(t)`` over that
