@@ -401,3 +401,29 @@ def test_assembled_derivatives_equal_casadis_own(fig4, hip_locked):
     np.testing.assert_allclose(np.array(J), np.array(J_ref), rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(np.array(H), np.array(H_ref), rtol=1e-10, atol=1e-9)
     assert np.abs(np.array(H)).max() > 1.0  # the comparison is not between zeros
+
+
+def test_a_process_that_solved_the_bound_leaves_no_jit_folder(tmp_path):
+    """The bound's compiled point functions (lab.trajopt.derivatives) are dropped at exit
+    before the JIT folder is removed (lab.sim.rollout): nothing is left in the temp dir.
+    The oracle is the file system after the process ends."""
+    import os
+    import subprocess
+    import sys
+
+    from lab.sim.rollout import jit_enabled
+
+    if not jit_enabled():
+        pytest.skip("no C compiler: nothing is compiled")
+    code = (
+        "import lab\n"
+        "from lab.sim import rollout\n"
+        "print(rollout._JIT_DIR)\n"
+        "lab.recoverability_bound(lab.double_pendulum(), intervals=6, warm_start=None)\n"
+    )
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    folder = out.stdout.strip().splitlines()[0]
+    assert folder.startswith(str(tmp_path)), folder  # the JIT folder was made in tmp_path
+    assert not os.path.exists(folder), os.listdir(folder)

@@ -18,6 +18,8 @@ colour of the Hessian).  Like :mod:`lab.core.models`, a builder: symbols are mad
 
 from __future__ import annotations
 
+import atexit
+
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
@@ -27,6 +29,9 @@ from lab.trajopt.transcription import poly
 
 _CACHE: dict = {}  # the compiled point functions of the last few programs
 _KEPT = 8
+# dropped at exit before lab.sim.rollout's own handler (registered earlier, so run
+# later) removes the JIT folder: CasADi deletes a compiled Function's files with it
+atexit.register(_CACHE.clear)
 
 
 def point_derivatives(path_fn, nf, degree, h, S) -> dict:
