@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lab.reports import atomic
+
 FOOT_M = (-0.1, 0.1)  # [m] the paper's CoP interval (Section III)
 # [m] "on the edge": the lab's failure slack (FailureCriteria.cop_tol_m).  A regulator
 # that clamps its CoP at the edge sits within it (the CoP regulator's first-order CoP
@@ -162,7 +164,8 @@ class Animator:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         anim = FuncAnimation(self.fig, self.update, frames=len(self.frame_t), blit=False)
-        anim.save(path, writer=PillowWriter(fps=fps), dpi=80)
+        with atomic.replacing(path) as tmp:
+            anim.save(tmp, writer=PillowWriter(fps=fps), dpi=80)
         return path
 
     def close(self) -> None:

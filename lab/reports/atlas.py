@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from lab.reports import atomic
 from lab.reports.export import git_state, to_markdown
 
 # One line style per curve, readable in print without colour.
@@ -124,11 +125,12 @@ def write_atlas(spec, table, cover, stats, folder: Path) -> Path:
                     }
                 )
     full = pd.concat([table, pd.DataFrame(extra)], ignore_index=True)
-    full.to_csv(folder / "table.csv", index=False)
-    cover.to_csv(folder / "coverage.csv", index=False)
+    atomic.write_csv(folder / "table.csv", full, index=False)
+    atomic.write_csv(folder / "coverage.csv", cover, index=False)
     text = summary_text(full, cover)
-    (folder / "summary.md").write_text(
-        f"# {spec.title}\n\n{text}\n\n## coverage\n\n{to_markdown(cover)}\n"
+    atomic.write_text(
+        folder / "summary.md",
+        f"# {spec.title}\n\n{text}\n\n## coverage\n\n{to_markdown(cover)}\n",
     )
     manifest = {
         "study": spec.name,
@@ -142,7 +144,7 @@ def write_atlas(spec, table, cover, stats, folder: Path) -> Path:
         "errors": stats.errors,
         "wall_s": stats.wall_s,
     }
-    (folder / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str) + "\n")
+    atomic.write_text(folder / "manifest.json", json.dumps(manifest, indent=2, default=str) + "\n")
     dense = np.linspace(0.0, 2 * math.pi, 721)
     for sl in spec.slices:
         curves = references(model, sl, spec.foot, dense)
@@ -211,8 +213,10 @@ def plot_slice(part: pd.DataFrame, slice_name: str, path: Path, dense=None) -> N
     fig.legend(handles, labels, loc="lower center", ncol=min(8, len(labels)), fontsize=8)
     fig.suptitle(f"atlas, {slice_name} slice")
     fig.tight_layout(rect=(0, 0.06, 1, 1))
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    try:
+        atomic.savefig(fig, path, dpi=130)
+    finally:
+        plt.close(fig)
 
 
 def plot_coverage(cover: pd.DataFrame, path: Path) -> None:
@@ -244,5 +248,7 @@ def plot_coverage(cover: pd.DataFrame, path: Path) -> None:
     ax.axhline(1.0, color="black", lw=0.8, ls="--")
     ax.legend(title="slice")
     fig.tight_layout()
-    fig.savefig(path, dpi=140)
-    plt.close(fig)
+    try:
+        atomic.savefig(fig, path, dpi=140)
+    finally:
+        plt.close(fig)

@@ -41,6 +41,21 @@ def write_text(path, text: str) -> Path:
     return Path(path)
 
 
+def write_csv(path, frame, **kw) -> Path:
+    """``frame.to_csv(path, **kw)``, atomically."""
+    with replacing(path) as tmp:
+        frame.to_csv(tmp, **kw)
+    return Path(path)
+
+
+def savefig(fig, path, **kw) -> Path:
+    """``fig.savefig(path, **kw)``, atomically (the format from ``path``'s suffix)."""
+    path = Path(path)
+    with replacing(path) as tmp:
+        fig.savefig(tmp, format=path.suffix.lstrip(".") or None, **kw)
+    return path
+
+
 def remove_stale(folder) -> list[Path]:
     """Remove the temporary files in ``folder`` whose writer process is gone."""
     removed = []

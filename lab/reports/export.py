@@ -166,7 +166,7 @@ def write_trajectories(table: pd.DataFrame, folder: Path, store) -> list[str]:
                 continue
             folder.mkdir(parents=True, exist_ok=True)
             name = _slug(table.attrs.get("study", "trajectory")) + ".csv"
-            frame.to_csv(folder / name, index=False)
+            atomic.write_csv(folder / name, frame, index=False)
             out.append(f"trajectories/{name}")
         return out
     for _, row in table.iterrows():
@@ -178,8 +178,7 @@ def write_trajectories(table: pd.DataFrame, folder: Path, store) -> list[str]:
             continue
         folder.mkdir(parents=True, exist_ok=True)
         name = _slug(row["controller"], row["variant"], f"{row['impulse_Ns']:g}Ns") + ".csv"
-        with atomic.replacing(folder / name) as tmp:
-            frame.to_csv(tmp, index=False)
+        atomic.write_csv(folder / name, frame, index=False)
         out.append(f"trajectories/{name}")
     return out
 

@@ -39,8 +39,7 @@ def save(fig, path) -> Path:
     path = Path(path)
     try:
         fig.tight_layout()
-        with atomic.replacing(path) as tmp:
-            fig.savefig(tmp, dpi=120, format=path.suffix.lstrip(".") or None)
+        atomic.savefig(fig, path, dpi=120)
     finally:
         plt.close(fig)
     return path
@@ -250,11 +249,10 @@ def plot_tracking(frame: pd.DataFrame, path: Path, title: str, foot=(-0.1, 0.1))
     ax.legend(fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    try:
+        return atomic.savefig(fig, path, dpi=100)
+    finally:
+        plt.close(fig)
 
 
 def case_keys(table: pd.DataFrame) -> list[str]:
