@@ -14,6 +14,7 @@ import pytest
 
 from lab.analysis import human
 from lab.cli import human as cli_human
+from lab.reports.plots import human_fit
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +25,9 @@ def fig10():
 @pytest.fixture(scope="module")
 def fit(tmp_path_factory):
     png = tmp_path_factory.mktemp("human") / "fit.png"
-    return human.compare_human(human.EXAMPLE_CSV, out=png), png
+    fit = human.compare_human(human.EXAMPLE_CSV)
+    human_fit(fit, png)
+    return fit, png
 
 
 def test_table_ii_model_and_gains(fig10):

@@ -307,9 +307,7 @@ def test_dask_local_cluster_gives_the_serial_table(serial_search, tmp_path):
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
     ) as cluster:
-        tables, stats = runner.run_studies(
-            [st], out=tmp_path, scheduler=cluster.scheduler_address
-        )
+        tables, stats = runner.run_studies([st], out=tmp_path, scheduler=cluster.scheduler_address)
     assert "dask" in stats.executor and stats.computed > 0
     assert T.table_equal(table, tables["small"], ignore=KEY)
 

@@ -146,29 +146,6 @@ def paper_fig10(force_N: float | None = None, duration_s: float | None = None) -
     }
 
 
-def plot_fig10(result: dict, path) -> None:
-    """Ankle and hip angles and the CoP over time, as in Fig. 10."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    tr = result["trajectory"]
-    fig, axes = plt.subplots(3, 1, figsize=(6, 7), sharex=True)
-    for ax, y, label in zip(
-        axes, (tr.q[:, 0], tr.q[:, 1], tr.cop), ("ankle [rad]", "hip [rad]", "CoP [m]")
-    ):
-        ax.plot(tr.t, y, color="C0")
-        ax.set_ylabel(label)
-    for edge in FOOT_M:
-        axes[2].axhline(edge, color="r", lw=0.8, ls=":")
-    axes[2].set_xlabel("t [s]")
-    fig.suptitle(result["title"])
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
 # --- recordings ---------------------------------------------------------------------
 
 
@@ -285,13 +262,12 @@ def compare_human(
     path,
     guess=None,
     baseline: bool = False,
-    out=None,
     dt: float = 1e-4,
 ) -> HumanFit:
     """Fit the push magnitude [N] and duration [s] behind the recording at ``path``
     by least squares over the simulated response (module docstring).  ``guess``
-    defaults to Table II's 205 N / 0.1 s.  With ``out`` (a .png path) the recording,
-    the simulation at the fit and the fit error are plotted there."""
+    defaults to Table II's 205 N / 0.1 s.  The plot of a fit:
+    :func:`lab.reports.plots.human_fit`."""
     from scipy.optimize import least_squares
 
     rec = load_recording(path, baseline=baseline)
@@ -345,41 +321,7 @@ def compare_human(
         recording=rec,
         trajectory=tr,
     )
-    if out is not None:
-        plot_fit(fit, out)
     return fit
-
-
-def plot_fit(fit: HumanFit, path) -> None:
-    """Recording (dots) and simulation at the fit (line) per channel, and the fit
-    error below each."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rec = fit.recording
-    names = list(rec.channels)
-    sim = simulated_channels(fit.trajectory, rec.t, names)
-    fig, axes = plt.subplots(2, len(names), figsize=(4 * len(names), 5), sharex=True, squeeze=False)
-    for j, n in enumerate(names):
-        ax = axes[0, j]
-        ax.plot(rec.t, rec.channels[n], ".", ms=2, color="0.5", label="recording")
-        ax.plot(fit.trajectory.t, simulated_channels(fit.trajectory, fit.trajectory.t, [n])[n],
-                color="C0", label="simulation")  # fmt: skip
-        ax.set_title(n)
-        ax.legend(fontsize=7)
-        err = axes[1, j]
-        err.plot(rec.t, sim[n] - rec.channels[n], color="C3", lw=0.8)
-        err.set_title(f"fit error, rms {fit.rms[n]:.2g}", fontsize=9)
-        err.set_xlabel("t [s]")
-    fig.suptitle(
-        f"{Path(rec.path).name}: {fit.force_N:.1f} +- {fit.force_se_N:.1f} N for "
-        f"{fit.duration_s:.4f} +- {fit.duration_se_s:.4f} s ({fit.impulse_Ns:.2f} N s)"
-    )
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def make_example_recording(

@@ -68,5 +68,3 @@ def ranking(table: pd.DataFrame, reference: str = "ideal") -> pd.DataFrame:
     order = {name: i for i, name in enumerate(dict.fromkeys(table["imperfection"]))}
     out["_o"] = out["imperfection"].map(order)
     return out.sort_values(["_o", "rank", "controller"]).drop(columns="_o").reset_index(drop=True)
-
-

@@ -7,7 +7,11 @@ from lab.analysis.human import EXAMPLE_CSV, compare_human
 
 
 def _cli(args) -> int:
-    fit = compare_human(args.file, baseline=args.baseline, out=args.out)
+    fit = compare_human(args.file, baseline=args.baseline)
+    if args.out:
+        from lab.reports.plots import human_fit
+
+        human_fit(fit, args.out)
     print(f"recording {args.file}: {fit.recording.t.size} samples, channels "
           f"{', '.join(fit.recording.channels)}")  # fmt: skip
     print(f"  push     {fit.force_N:8.2f} +- {fit.force_se_N:.2f} N")

@@ -420,3 +420,30 @@ def plot_ranking(rank: pd.DataFrame, path: str | Path, title: str = "") -> Path:
     ax.set_title(title or "ranking under each imperfection")
     ax.legend(fontsize=8)
     return save(fig, path)
+
+
+def human_fit(fit, path) -> Path:
+    """A :func:`lab.analysis.human.compare_human` fit: the recording (dots) and the
+    simulation at the fit (line) per channel, and the fit error below each."""
+    from lab.analysis.human import simulated_channels
+
+    rec = fit.recording
+    names = list(rec.channels)
+    sim = simulated_channels(fit.trajectory, rec.t, names)
+    fig, axes = plt.subplots(2, len(names), figsize=(4 * len(names), 5), sharex=True, squeeze=False)
+    for j, n in enumerate(names):
+        ax = axes[0, j]
+        ax.plot(rec.t, rec.channels[n], ".", ms=2, color="0.5", label="recording")
+        ax.plot(fit.trajectory.t, simulated_channels(fit.trajectory, fit.trajectory.t, [n])[n],
+                color="C0", label="simulation")  # fmt: skip
+        ax.set_title(n)
+        ax.legend(fontsize=7)
+        err = axes[1, j]
+        err.plot(rec.t, sim[n] - rec.channels[n], color="C3", lw=0.8)
+        err.set_title(f"fit error, rms {fit.rms[n]:.2g}", fontsize=9)
+        err.set_xlabel("t [s]")
+    fig.suptitle(
+        f"{Path(rec.path).name}: {fit.force_N:.1f} +- {fit.force_se_N:.1f} N for "
+        f"{fit.duration_s:.4f} +- {fit.duration_se_s:.4f} s ({fit.impulse_Ns:.2f} N s)"
+    )
+    return save(fig, path)

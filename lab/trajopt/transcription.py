@@ -116,9 +116,7 @@ def evaluate_polynomials(knots, d: Discretization, t):
     a = np.zeros_like(q)
     for kk in np.unique(k):
         sel = k == kk
-        qq, vv, aa = poly_eval(
-            knots["Q"][:, kk], knots["V"][:, kk], knots["C"][kk], hk[kk], s[sel]
-        )
+        qq, vv, aa = poly_eval(knots["Q"][:, kk], knots["V"][:, kk], knots["C"][kk], hk[kk], s[sel])
         q[sel], v[sel], a[sel] = qq, vv, aa
     return q @ S.T, v @ S.T, a @ S.T
 
