@@ -398,6 +398,7 @@ def test_assembled_derivatives_equal_casadis_own(fig4, hip_locked):
     J_ref = ca.Function("J", [prob.w], [ca.jacobian(g, prob.w)])(x)
     lag = 0.7 * -prob.P + ca.dot(ca.DM(lam), g)
     H_ref = ca.Function("H", [prob.w], [ca.triu(ca.hessian(lag, prob.w)[0])])(x)
+    # the same products summed in another order: round-off only (entries up to ~450)
     np.testing.assert_allclose(np.array(J), np.array(J_ref), rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(np.array(H), np.array(H_ref), rtol=1e-10, atol=1e-9)
     assert np.abs(np.array(H)).max() > 1.0  # the comparison is not between zeros

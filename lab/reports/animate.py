@@ -162,7 +162,6 @@ class Animator:
         from matplotlib.animation import FuncAnimation, PillowWriter
 
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         anim = FuncAnimation(self.fig, self.update, frames=len(self.frame_t), blit=False)
         with atomic.replacing(path) as tmp:
             anim.save(tmp, writer=PillowWriter(fps=fps), dpi=80)

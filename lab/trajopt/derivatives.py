@@ -38,8 +38,9 @@ def point_derivatives(path_fn, nf, degree, h, S) -> dict:
     """The rows ``g(w_k, s)`` of one constraint point at local time ``s`` of an
     interval with variables ``w_k``, their Jacobian and the upper triangle of
     ``d2(lam^T g)/dw_k^2`` (nonzeros as vectors, their patterns beside), compiled
-    (``-O0``: these functions run about a hundred times per solve, so compiling
-    longer would cost more than it saves); cached by the functions themselves."""
+    (``-O0``: on the bound's grid ``-O1`` compiled an interval's functions in 7.7 s
+    against 1.8 s and saved 0.8 s of evaluation over a solve); cached by the functions
+    themselves."""
     wk, s, Sd = ca.SX.sym("w", (degree + 1) * nf), ca.SX.sym("s"), ca.DM(S)
     parts = [wk[i * nf : (i + 1) * nf] for i in range(degree + 1)]
     q, v, a = poly(parts[0], parts[1], parts[2:], h, s)
