@@ -265,6 +265,15 @@ def _joint_ranges(model, joint_range_rad, criteria: FailureCriteria) -> list[tup
     return out
 
 
+# The rows are scaled where they are written (forces and moments in m g, torques in
+# their limit, angles in radians), and IPOPT's gradient-based rescaling only distorts
+# them for the bound: without it 83 -> 60 iterations from the same start, to the same
+# optimum (docs/bound.md).  The kernel's rays keep IPOPT's default, which the atlas's
+# warm-start chain was measured with (on coarse grids the two reach local optima a few
+# 1e-4 apart from different starts).
+BOUND_IPOPT_OPTIONS = {"ipopt.nlp_scaling_method": "none"}
+
+
 def recoverability_bound(
     model,
     disturbance_point: tuple[int, float] = (-1, 0.5),
@@ -284,7 +293,7 @@ def recoverability_bound(
     check_tol: float = CHECK_TOL,
     refine_rounds: int = REFINE_ROUNDS,
     criteria: FailureCriteria | None = None,
-    warm_start: str | BoundResult | None = "copr",
+    warm_start: str | BoundResult | None = None,
     warm_start_impulse_Ns: float = 15.0,
     ipopt_options: dict | None = None,
 ) -> BoundResult:
@@ -313,9 +322,12 @@ def recoverability_bound(
     ``check_tol``, that point becomes a constraint point and the NLP is solved again
     from its last solution, at most ``refine_rounds`` times.
 
-    ``warm_start``: ``"copr"`` (or any registered controller name) starts IPOPT from
-    that controller's simulated response to ``warm_start_impulse_Ns``; a
-    :class:`BoundResult` starts from that solution (any grid); None from rest.
+    ``warm_start``: None (the default) starts IPOPT from rest, the joints still and the
+    first knot's velocity that of a ``warm_start_impulse_Ns`` push; ``"copr"`` (or any
+    registered controller name) from that controller's simulated response to
+    ``warm_start_impulse_Ns``; a :class:`BoundResult` from that solution (any grid).
+    From rest is the faster start: Fig. 4's bound in 53 iterations against 60 from
+    copr's response, without simulating one (docs/bound.md).
     """
     t0 = time.perf_counter()
     setup = _setup(
@@ -341,8 +353,9 @@ def recoverability_bound(
     free = setup["free"]
     v_unit = impulse_velocity(model, (link, at), free)[free]
     w0 = _initial_guess(model, setup["d"], free, warm_start, warm_start_impulse_Ns, v_unit)
+    opts = {**BOUND_IPOPT_OPTIONS, **(ipopt_options or {})}
     solved = _solve(
-        model, setup, None, v_unit, w0, ipopt_options, check_per_interval, check_tol, refine_rounds
+        model, setup, None, v_unit, w0, opts, check_per_interval, check_tol, refine_rounds
     )
     solved.pop("restart")
     return BoundResult(

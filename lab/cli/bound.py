@@ -20,9 +20,7 @@ def _cli(args) -> int:
     grids = [args.intervals] if not args.refine else [args.intervals * 2**i for i in range(4)]
     res = None
     for n in grids:
-        res = recoverability_bound(
-            model, intervals=n, warm_start=res if res is not None else "copr", **kw
-        )
+        res = recoverability_bound(model, intervals=n, warm_start=res, **kw)
         if args.refine:
             print(
                 f"intervals {n:4d}  degree {args.degree}  bound {res.impulse_Ns:8.3f} N s  "
