@@ -10,8 +10,9 @@ Every ``period_s`` the controller solves a quadratic program over a lookahead of
 * ``(Ad, Bd)``: ``model.linearize()`` (upright rest) with a zero-order hold at
   ``period_s``, which is also how the simulator applies the input.
 * ``Q, R``: the stage weights of Eq. (2)'s LQR (Fig. 4's by default, ``lqr_weights``).
-* ``P``: the discrete Riccati solution for ``(Ad, Bd, Q, R)`` (``control.dlqr``).  With
-  it, the unconstrained optimum is the discrete LQR ``u = -K x`` for any ``N``.  With no
+* ``P``: the discrete Riccati solution for ``(Ad, Bd, Q, R)``
+  (:func:`controllers.lqr.dare_gain`).  With it, the unconstrained optimum is the
+  discrete LQR ``u = -K x`` for any ``N``.  With no
   terminal cost a 1.0 s horizon is unstable: the unconstrained receding-horizon gain
   leaves a closed-loop eigenvalue at about 1.027.
 * **CoP constraint, linearized.**  Eq. (5) gives ``x_CoP = -tau_0 / F_normal`` with
@@ -38,7 +39,8 @@ so the Hessian is block diagonal, constant and well conditioned (cond ~1.1 on Fi
 model), the linear term is zero, and ``x_0`` enters only the constraint bounds:
 ``tau_0 = F x_0 + G w`` with ``F, G`` from ``x_{k+1} = (Ad - Bd K) x_k + Bd w_k``.  Since
 ``w = 0`` is the unconstrained optimum, no constraint is active exactly when ``w = 0``
-satisfies the bounds.
+satisfies the bounds; then ``w = 0`` is the solution and no solver is called (most
+samples of a trial: before and after the constraint binds).
 
 Back-ends (``backend``, :mod:`controllers.clqr_qp`): ``"osqp"`` (default, OSQP called
 directly on the condensed problem, set up once), ``"cvxpy-osqp"`` and
@@ -64,13 +66,12 @@ from __future__ import annotations
 import math
 import time
 
-import control
 import numpy as np
 import scipy.linalg
 
 from controllers.base import Command, SampledController
 from controllers.clqr_qp import BACKENDS, CondensedQP, Cvxpy, OsqpCondensed, condense
-from controllers.lqr import lqr_weights
+from controllers.lqr import dare_gain, lqr_weights
 from controllers.registry import make, register
 from controllers.saturation import AnkleSaturation
 from lab.core.params import check_foot
@@ -170,7 +171,7 @@ class ConstrainedLQR(SampledController):
         A, B = model.linearize()
         self.Ad, self.Bd = zoh(A, B, self.period_s)
         self.Q, self.R = lqr_weights(model, Q, R)
-        K, P, _ = control.dlqr(self.Ad, self.Bd, self.Q, self.R)
+        K, P = dare_gain(self.Ad, self.Bd, self.Q, self.R)
         self.K, self.P = np.asarray(K), np.asarray(P)
         mg = model.total_mass_kg * model.g
         # Linearized Eq. (5): -tau_0 / (m g) in [lo, hi]  <=>  tau_0 in [-hi m g, -lo m g].
@@ -197,18 +198,24 @@ class ConstrainedLQR(SampledController):
 
     def fallback_torque(self, x: np.ndarray) -> np.ndarray:
         """The ankle-saturated LQR torque (``lqr_sat``) at ``x``."""
-        return np.array(self._sat.clamp(x, self._lqr.control_numeric(x))).ravel()
+        return self._sat.clamp_numeric(x, self._lqr.control_numeric(x))
 
     def control(self, t: float, x) -> Command:
         x = np.asarray(x, dtype=float).ravel()
-        t0 = time.perf_counter()
-        w, ok, status, iters = self._qp_solver.solve(x)
-        solve_us = (time.perf_counter() - t0) * 1e6
         qp = self.qp
+        t0 = time.perf_counter()
+        lo, hi = qp.bounds(x)
+        if (lo <= 0.0).all() and (hi >= 0.0).all():
+            # w = 0, the unconstrained optimum, meets every bound: it is the QP's
+            # solution, exactly, and no solver is called (most samples of a trial)
+            w, ok, status, iters = np.zeros(qp.N * qp.nu), True, 1, 0
+            self._qp_solver.solved_at_zero()
+        else:
+            w, ok, status, iters = self._qp_solver.solve(x)
+        solve_us = (time.perf_counter() - t0) * 1e6
         n_active = -1
         accepted = ok and np.isfinite(w).all()
         if accepted:
-            lo, hi = qp.bounds(x)
             gw = qp.G @ w
             violation = max(float(np.max(lo - gw)), float(np.max(gw - hi)), 0.0)
             accepted = violation <= self._viol_tol
@@ -218,7 +225,7 @@ class ConstrainedLQR(SampledController):
             u = -self.K @ x + w[: qp.nu]
             tau0_qp = float(u[0])
             if self.cop_clamp == "exact":
-                u = np.array(self._sat.clamp(x, u)).ravel()
+                u = self._sat.clamp_numeric(x, u)
         else:
             u = self.fallback_torque(x)
             tau0_qp = math.nan

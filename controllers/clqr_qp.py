@@ -139,6 +139,11 @@ class OsqpCondensed:
         self._solver.warm_start(x=np.zeros(self.qp.N * self.qp.nu), y=np.zeros(self.qp.N))
         self._prev = None
 
+    def solved_at_zero(self) -> None:
+        """The sample's solution was ``w = 0`` with no bound active (the controller did
+        not call :meth:`solve`): the next solve starts from there."""
+        self._prev = (np.zeros(self.qp.N * self.qp.nu), np.zeros(self.qp.N))
+
     def solve(self, x0: np.ndarray):
         qp = self.qp
         lo, hi = qp.bounds(x0)
@@ -228,6 +233,9 @@ class Cvxpy:
 
     def reset(self) -> None:
         """Nothing outlives a sample: every solve starts cold (``warm_start=False``)."""
+
+    def solved_at_zero(self) -> None:
+        """Nothing to remember (see :meth:`reset`)."""
 
     def solve(self, x0: np.ndarray):
         cp = self._cp

@@ -1,10 +1,17 @@
-"""Full-state LQR, Eq. (2): tau = -K_LQR [q; v], with gains from python-control."""
+"""Full-state LQR, Eq. (2): tau = -K_LQR [q; v].
+
+The gains come from SciPy's Riccati solvers, called exactly as python-control's
+``lqr`` and ``dlqr`` call them (python-control without slycot, as installed here):
+the same numbers bit for bit (``tests/test_models.py`` checks it against
+``control.lqr``), without importing ``scipy.signal``, which python-control pulls in
+and which costs 1.5 to 2.5 s at every start of a process on this machine.
+"""
 
 from __future__ import annotations
 
 import casadi as ca
-import control
 import numpy as np
+import scipy.linalg
 
 from controllers.base import ContinuousController, Law
 from controllers.registry import register
@@ -49,12 +56,26 @@ def lqr_weights(model, Q=None, R=None) -> tuple[np.ndarray, np.ndarray]:
     return Qm, Rm
 
 
+def care_gain(A, B, Q, R) -> np.ndarray:
+    """The continuous LQR gain ``K = R^-1 B' X``, ``X`` the stabilizing solution of
+    ``A' X + X A - X B R^-1 B' X + Q = 0`` (``control.lqr``'s computation)."""
+    X = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    return np.linalg.solve(R, B.T @ X)
+
+
+def dare_gain(A, B, Q, R) -> tuple[np.ndarray, np.ndarray]:
+    """The discrete LQR gain ``K = (B' P B + R)^-1 B' P A`` and ``P``, the stabilizing
+    solution of ``P = A' P A - A' P B (B' P B + R)^-1 B' P A + Q`` (``control.dlqr``'s
+    computation)."""
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    return scipy.linalg.solve(B.T @ P @ B + R, B.T @ P @ A), P
+
+
 def lqr_gain(model, Q=None, R=None) -> np.ndarray:
-    """K of Eq. (2) from ``control.lqr`` on ``model.linearize()``."""
+    """K of Eq. (2): :func:`care_gain` on ``model.linearize()``."""
     A, B = model.linearize()
     Qm, Rm = lqr_weights(model, Q, R)
-    K, _, _ = control.lqr(A, B, Qm, Rm)
-    return np.asarray(K)
+    return care_gain(np.array(A, dtype=float), np.array(B, dtype=float), Qm, Rm)
 
 
 @register("lqr")

@@ -89,7 +89,7 @@ from controllers.base import Command, SampledController
 from controllers.lqr import lqr_weights
 from controllers.registry import register
 from lab.core.params import HIP_TORQUE_LIMIT_NM, check_foot, check_positive, check_range
-from lab.sim.rollout import compile_function
+from lab.sim.rollout import Buffered, compile_function
 
 QP_SOLVERS = ("hpipm", "fatrop", "qrqp", "osqp")
 GRIDS = ("graded", "uniform")
@@ -192,9 +192,12 @@ def _path_rows(model, x0, x1, tau, p):
 
 
 def _compiled(model) -> dict:
-    """The model's compiled pieces: ``step`` (one RK4 step and its Jacobians),
-    ``chain`` (Jacobians of consecutive steps multiplied), ``rows`` (the path rows and
-    their Jacobians) and ``assemble`` (one interval's ``y`` and Jacobian block)."""
+    """The model's pieces: ``step`` (one RK4 step and its Jacobians; ``step_c`` the
+    same compiled, for numbers), ``chain`` (Jacobians of consecutive steps
+    multiplied), ``rows`` (the path rows and their Jacobians) and ``assemble`` (one
+    interval's ``y`` and Jacobian block).  The pieces stay uncompiled: the QP data
+    built from them is compiled whole (a compiled library cannot be compiled into
+    another, :func:`lab.sim.rollout.compile_function`)."""
     if model in _COMPILED:
         return _COMPILED[model]
     n, nx = model.nq, model.nx
@@ -203,13 +206,15 @@ def _compiled(model) -> dict:
     tau, dt = ca.SX.sym("tau", n), ca.SX.sym("dt")
     p = ca.SX.sym("p", 5)
     xn = _rk4_step(model, x, tau, dt)
-    step = compile_function(
+    step_args = (
         "nmpc_rt_step",
         [x, tau, dt],
         [xn, ca.densify(ca.jacobian(xn, x)), ca.densify(ca.jacobian(xn, tau))],
         ["x", "tau", "dt"],
         ["x_next", "A", "B"],
     )
+    step = ca.Function(*step_args, {"cse": True})
+    step_c = compile_function(*step_args)
     A, B = ca.SX.sym("A", nx, nx), ca.SX.sym("B", nx, n)
     Jx, Ju = ca.SX.sym("Jx", nx, nx), ca.SX.sym("Ju", nx, n)
     chain = ca.Function(
@@ -220,7 +225,7 @@ def _compiled(model) -> dict:
         ["Jx_next", "Ju_next"],
     )
     r = _path_rows(model, x, x1, tau, p)
-    rows = compile_function(
+    rows = ca.Function(
         "nmpc_rt_rows",
         [x, x1, tau, p],
         [
@@ -231,6 +236,7 @@ def _compiled(model) -> dict:
         ],
         ["x0", "x1", "tau", "p"],
         ["r", "R0", "R1", "Rt"],
+        {"cse": True},
     )
     # one interval: y = [x_next; rows + slacks], J = dy / d[x; u] with u scaled
     nr = r.size1()
@@ -251,7 +257,14 @@ def _compiled(model) -> dict:
         ["x_next", "r", "u", "R0", "R1", "Rt", "Jx", "Ju"],
         ["y", "J"],
     )
-    out = {"step": step, "chain": chain, "rows": rows, "assemble": assemble, "n_rows": nr}
+    out = {
+        "step": step,
+        "step_c": step_c,
+        "chain": chain,
+        "rows": rows,
+        "assemble": assemble,
+        "n_rows": nr,
+    }
     _COMPILED[model] = out
     return out
 
@@ -323,46 +336,6 @@ def stage_functions(model, h, steps):
     return ca.Function(
         "nmpc_rt_stages", [X, U, p], [ca.horzcat(*Y), ca.horzcat(*J)], ["X", "U", "p"], ["Y", "J"]
     )
-
-
-class Buffered:
-    """A CasADi Function evaluated in place (``casadi.FunctionBuffer``): each input and
-    output is a numpy array of its nonzeros (column-major), bound once, so a call
-    converts and allocates nothing.  ``args`` may pass arrays to bind instead of new
-    ones (another Buffered's outputs: the QP reads the QP data where they are
-    written).  Every input and output is bound: CasADi's HPIPM interface crashes on an
-    unbound one.  ``rebind``: bind the pointers anew before every call (a conic clears
-    its result pointers while it evaluates: bound once, HPIPM's step was written on
-    the first call only).  A failing evaluation raises ``RuntimeError`` as a call
-    does."""
-
-    def __init__(self, fn: ca.Function, args: dict | None = None, rebind: bool = False):
-        self.fn = fn
-        self._buf, self._eval = fn.buffer()
-        args = args or {}
-        self.args = [args[i] if i in args else np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
-        self.res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
-        for i, a in enumerate(self.args):
-            if a.dtype != np.float64 or not a.flags.c_contiguous or a.size != fn.nnz_in(i):
-                raise ValueError(f"input {i} of {fn.name()}: {fn.nnz_in(i)} contiguous doubles")
-        self._views = [memoryview(a) for a in self.args], [memoryview(r) for r in self.res]
-        self._rebind = bool(rebind)
-        self._bind()
-
-    def _bind(self) -> None:
-        set_arg, set_res = self._buf.set_arg, self._buf.set_res
-        for i, v in enumerate(self._views[0]):
-            set_arg(i, v)
-        for i, v in enumerate(self._views[1]):
-            set_res(i, v)
-
-    def __call__(self) -> None:
-        if self._rebind:
-            self._bind()
-        self._eval()
-
-    def stats(self) -> dict:
-        return self._buf.stats()
 
 
 @register("nmpc_rt")
@@ -477,7 +450,7 @@ class RealTimeNMPC(SampledController):
         self.K_term = np.linalg.solve(Rl + Bd.T @ P @ Bd, Bd.T @ P @ Ad)  # past the horizon
 
         self._stages = stage_functions(model, self.h, self.steps)
-        self._step = _compiled(model)["step"]
+        self._step = _compiled(model)["step_c"]
         self._hold_steps = max(1, int(math.ceil(self.period_s / self.max_step_s - 1e-9)))
         self._clamp = _clamp_function(model, self._hold_steps)
         self._p = np.array(

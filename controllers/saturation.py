@@ -9,12 +9,40 @@ ignores the normal force's change with the motion and behaves differently.
 
 from __future__ import annotations
 
+import weakref
+
 import casadi as ca
 import numpy as np
 
 from controllers.base import Command, Controller, Law, split_state
 from controllers.registry import make, register
 from lab.core.params import check_foot
+from lab.sim.rollout import Buffered, compile_function
+
+_NUMERIC: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> Function
+
+
+def _clamped(model, x, tau, lo_f, hi_f):
+    """``tau`` with its ankle entry clamped into Eq. (5)'s range for the foot
+    ``(lo_f, hi_f)`` at the state ``x``."""
+    q, v = split_state(x, model.nq)
+    lo, hi = model.fn.ankle_range(q, v, tau, lo_f, hi_f)
+    return ca.vertcat(ca.fmin(ca.fmax(tau[0], lo), hi), tau[1:])
+
+
+def _numeric_clamp(model) -> ca.Function:
+    """``clamp(x, tau, lo, hi) -> u``: :func:`_clamped` compiled once per model."""
+    if model not in _NUMERIC:
+        x, tau = ca.SX.sym("x", model.nx), ca.SX.sym("tau", model.nu)
+        lo, hi = ca.SX.sym("lo"), ca.SX.sym("hi")
+        _NUMERIC[model] = compile_function(
+            "ankle_clamp",
+            [x, tau, lo, hi],
+            [_clamped(model, x, tau, lo, hi)],
+            ["x", "tau", "lo", "hi"],
+            ["u"],
+        )
+    return _NUMERIC[model]
 
 
 class AnkleSaturation(Controller):
@@ -32,10 +60,20 @@ class AnkleSaturation(Controller):
 
     def clamp(self, x, tau):
         """tau with its ankle entry clamped; CasADi expressions or numbers."""
-        q, v = split_state(x, self.model.nq)
-        lo, hi = self.model.fn.ankle_range(q, v, tau, *self.foot_m)
-        ankle = ca.fmin(ca.fmax(tau[0], lo), hi)
-        return ca.vertcat(ankle, tau[1:])
+        return _clamped(self.model, x, tau, *self.foot_m)
+
+    def clamp_numeric(self, x, tau) -> np.ndarray:
+        """:meth:`clamp` of numbers, through one compiled Function evaluated in place:
+        the same numbers bit for bit in a twentieth of the time (a sampled controller
+        calls it every sample)."""
+        if getattr(self, "_numeric", None) is None:
+            lo, hi = (np.array([v]) for v in self.foot_m)
+            self._numeric = Buffered(_numeric_clamp(self.model), {2: lo, 3: hi})
+        fn = self._numeric
+        fn.args[0][:] = x
+        fn.args[1][:] = tau
+        fn()
+        return fn.res[0].copy()
 
     # continuous face
     def initial_state(self, x0):
@@ -52,7 +90,7 @@ class AnkleSaturation(Controller):
 
     def control(self, t, x) -> Command:
         cmd = self.inner.control(t, x)
-        u = np.array(self.clamp(np.asarray(x, float), np.asarray(cmd.u, float))).ravel()
+        u = self.clamp_numeric(x, cmd.u)
         return Command(u=u, info={**cmd.info, "tau0_unclamped": float(cmd.u[0])})
 
 

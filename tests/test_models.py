@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 import lab
+from controllers.clqr import zoh
+from controllers.lqr import dare_gain, lqr_gain
 from lab.core.paper import paper_data
 from lab.core.params import ChainParams, Link
 
@@ -154,6 +156,23 @@ def test_lqr_gain_equals_paper_K_LQR(fig4):
     A, B = fig4.linearize()
     K, _, _ = control.lqr(A, B, np.diag([1e4, 1e6, 1, 10]), np.diag([100, 100]))
     np.testing.assert_allclose(K, K_text, rtol=1e-3)
+    # the lab's own gain (SciPy's Riccati solver, called as python-control calls it)
+    # is python-control's bit for bit
+    np.testing.assert_array_equal(lqr_gain(fig4), K)
+
+
+def test_discrete_gain_equals_python_controls_dlqr(fig4):
+    """clqr's ``(K, P)`` (:func:`controllers.lqr.dare_gain`) equal ``control.dlqr``'s
+    bit for bit, and ``P`` solves the discrete Riccati equation."""
+    Ad, Bd = zoh(*fig4.linearize(), 0.01)
+    Q, R = np.diag([1e4, 1e6, 1, 10]), np.diag([100.0, 100.0])
+    K, P = dare_gain(Ad, Bd, Q, R)
+    K_ref, P_ref, _ = control.dlqr(Ad, Bd, Q, R)
+    np.testing.assert_array_equal(K, K_ref)
+    np.testing.assert_array_equal(P, P_ref)
+    S = Bd.T @ P @ Bd + R
+    residual = Ad.T @ P @ Ad - Ad.T @ P @ Bd @ np.linalg.solve(S, Bd.T @ P @ Ad) + Q - P
+    assert np.abs(residual).max() <= 1e-9 * np.abs(P).max()
 
 
 @pytest.mark.parametrize("name", ["asym", "biped"])

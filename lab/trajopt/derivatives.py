@@ -54,7 +54,9 @@ def point_derivatives(path_fn, nf, degree, h, S) -> dict:
         H = ca.triu(ca.hessian(ca.dot(lam, g), wk)[0])
         jv, hv = ca.vertcat(*J.nonzeros()), ca.vertcat(*H.nonzeros())
         _CACHE[key] = {
-            "g": compile_function("point_g", [wk, s], [g], ["w", "s"], ["g"], "-O0"),
+            "g": compile_function(
+                "point_g", [wk, s], [g], ["w", "s"], ["g"], "-O0", differentiable=True
+            ),
             "jac": compile_function("point_jac", [wk, s], [jv], ["w", "s"], ["jac"], "-O0"),
             "hess": compile_function(
                 "point_hess", [wk, lam, s], [hv], ["w", "lam", "s"], ["hess"], "-O0"
