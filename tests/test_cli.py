@@ -242,3 +242,21 @@ def test_compare_results_finds_a_changed_cell_and_ignores_timing(tmp_path):
         "s": "values differ in max_impulse_Ns"
     }
     assert cli.main(["compare-results", str(tmp_path / "a"), str(tmp_path / "b")]) == 1
+
+
+def test_bench_study_times_cold_runs_of_a_study(tmp_path, capsys):
+    """``balance-lab bench --study PATH --repeats 2``: two runs, each a fresh process
+    into a new folder (so the second is cold too: it computes every case again), and a
+    median; a study that fails to run is a one-line error naming it."""
+    from lab.cli import bench
+
+    p = write_study(tmp_path, stop=1.0)
+    assert cli.main(["bench", "--study", str(p), "--repeats", "2", "--jobs", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "cold results folder" in out and "n=2" in out
+    times = [float(t) for t in out.split("(all: ")[1].split(" s)")[0].split(", ")]
+    assert len(times) == 2 and all(t > 0 for t in times)
+    with pytest.raises(ValueError, match=r"study = 'no-such-study'.*failed"):
+        bench.bench_study("no-such-study", 1)
+    assert cli.main(["bench", "--study", str(p), "--repeats", "0"]) == 2
+    assert "--repeats = 0 is not allowed" in capsys.readouterr().err

@@ -7,7 +7,10 @@ delay), a sampled law whose every call the test records, the statics of the mode
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import math
+import queue
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -344,3 +347,79 @@ def test_an_early_stop_between_records_reports_the_failure_itself(dip):
         # intervals simulated before the stop, so they may be narrower
         assert (cut.failure, cut.failure_time) == (full.failure, full.failure_time)
         assert "nan" not in cut.failure_detail
+
+
+class Recording(cf.Executor):
+    """Runs the cases one by one on a background thread, in submission order, and
+    records at every ``submit`` the controllers of the cases then in flight (the new
+    one included), so that a test can see what ran beside what."""
+
+    def __init__(self):
+        self.pending: queue.Queue = queue.Queue()
+        self.inflight: dict[int, str] = {}
+        self.seen: list[tuple[str, ...]] = []
+        self.lock = threading.Lock()
+        threading.Thread(target=self._work, daemon=True).start()
+
+    def _work(self):
+        while True:
+            fut, fn, desc = self.pending.get()
+            try:
+                fut.set_result(fn(desc))
+            except Exception as err:  # noqa: BLE001 - handed to the driver as it is
+                fut.set_exception(err)
+            with self.lock:
+                del self.inflight[id(fut)]
+
+    def submit(self, fn, /, desc):
+        fut = cf.Future()
+        name = desc.get("controller", {}).get("name", "bound")
+        with self.lock:
+            self.inflight[id(fut)] = name
+            self.seen.append(tuple(sorted(self.inflight.values())))
+        self.pending.put((fut, fn, desc))
+        return fut
+
+
+def _searched(exclusive=None):
+    timing = {"latency": "one_period"}
+    if exclusive is not None:
+        timing["exclusive"] = exclusive
+    return S.from_dict(
+        {
+            "study": {"name": "small-alone"},
+            "disturbance": {"kind": "impulse"},
+            "search": {"low_Ns": 0.0, "high_Ns": 12.0, "resolution_Ns": 1.0, "probes": 3},
+            "controller": [{"name": "lqr"}, {"name": "lqr_sat"}],
+            "timing": timing,
+        }
+    )
+
+
+def test_exclusive_cases_run_first_with_nothing_beside_them(tmp_path):
+    """``[timing] exclusive = ["lqr"]``: every lqr case is submitted when nothing is in
+    flight and nothing joins it, all of them before any other case, even with no
+    window on the submissions; the table is the one without the key, case keys
+    included (only the schedule changes)."""
+    from lab.engine import runner
+
+    ex = Recording()
+    tables, _ = runner.run_studies(
+        [_searched(["lqr"])], out=tmp_path / "alone", executor=ex, window=None
+    )
+    lqr_at = [i for i, names in enumerate(ex.seen) if "lqr" in names]
+    assert lqr_at and all(ex.seen[i] == ("lqr",) for i in lqr_at)
+    assert lqr_at == list(range(len(lqr_at)))  # first, before any lqr_sat case
+    assert any(len(names) > 1 for names in ex.seen)  # the others did run side by side
+    free, _ = runner.run_studies([_searched()], out=tmp_path / "free", jobs=1)
+    a, b = tables["small-alone"], free["small-alone"]
+    assert T.table_equal(a, b, ignore=())
+    assert list(a["case_key"]) == list(b["case_key"])
+
+
+def test_exclusive_names_a_controller_of_the_study():
+    assert _searched(["lqr", "lqr_sat"]).timing.exclusive == ("lqr", "lqr_sat")
+    with pytest.raises(ValueError, match=r"\[timing\] exclusive = \['copr'\] is not allowed"):
+        _searched(["copr"])
+    with pytest.raises(ValueError, match=r"exclusive = 'lqr' is not allowed: it must be"):
+        _searched("lqr")

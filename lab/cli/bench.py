@@ -268,9 +268,45 @@ def bench_nmpc_rt(
     return lines
 
 
+def bench_study(name: str, repeats: int = 5, jobs: int | None = None) -> list[str]:
+    """Wall time of ``balance-lab run NAME`` from a cold results folder: each run a
+    fresh process (its own imports, compiles and process pool) writing into a new
+    empty folder, as a user waits for it; median and spread over ``repeats`` runs."""
+    import subprocess
+    import sys
+    import tempfile
+
+    cmd = [sys.executable, "-m", "lab", "run", name, "--quiet"]
+    if jobs is not None:
+        cmd += ["--jobs", str(int(jobs))]
+    seconds = []
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory(prefix="balance-lab-bench-") as out:
+            t0 = time.perf_counter()
+            done = subprocess.run([*cmd, "--out", out], capture_output=True, text=True)
+            seconds.append(time.perf_counter() - t0)
+        if done.returncode != 0:
+            last = (done.stderr.strip().splitlines() or ["(no message)"])[-1]
+            raise ValueError(f"study = {name!r}: `balance-lab run {name}` failed: {last}")
+    label = f"balance-lab run {name}, cold results folder"
+    return [
+        label,
+        summary("wall time", seconds, 1.0, "s")
+        + "   (all: "
+        + ", ".join(f"{t:.2f}" for t in sorted(seconds))
+        + " s)",
+    ]
+
+
 def _bench(args) -> int:
     from lab.cli import bench
 
+    if args.study:
+        if args.repeats < 1:
+            raise ValueError(f"--repeats = {args.repeats!r} is not allowed: it must be >= 1")
+        for line in bench.bench_study(args.study, args.repeats, args.jobs):
+            print(line)
+        return 0
     bench.main(repeats=args.repeats)
     return 0
 
@@ -278,4 +314,11 @@ def _bench(args) -> int:
 def add_cli(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks: medians and spread, alternatives side by side")
     b.add_argument("--repeats", type=int, default=7)
+    b.add_argument(
+        "--study",
+        metavar="NAME",
+        help="instead: time `balance-lab run NAME` from a cold results folder, each run a "
+        "fresh process (e.g. paper-fig6)",
+    )
+    b.add_argument("--jobs", type=int, default=None, help="with --study: worker processes")
     b.set_defaults(func=_bench)

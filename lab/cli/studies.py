@@ -417,6 +417,12 @@ impulse_Ns = [5.0, 10.0, 15.0]  # or { start = 0.0, stop = 20.0, step = 5.0 }; n
 # enabled = false
 # params = {}
 
+# The timing model (docs/realtime.md): "ideal" (the paper's), "one_period" or seconds;
+# with [timing] the table gains the real-time columns.
+# [timing]
+# latency = "ideal"
+# exclusive = []                # controllers whose trials run alone, first, for their timing
+
 # Imperfections: defaults in [sensing], [actuation], [plant], one case per entry.
 # [sensing]                     # keywords of lab.Sensing (noise_q_rad, delay_s, ...)
 # [actuation]                   # keywords of lab.Actuation (lag_s, torque_limit_Nm, ...)

@@ -84,10 +84,25 @@ def _ready() -> int:
     return os.getpid()
 
 
+# One worker per core: the numerical libraries' own threads would only compete with
+# the other workers.  threadpoolctl limits the thread pools already loaded (numpy's
+# OpenBLAS, inherited from the driver); CasADi loads its own OpenBLAS and OpenMP
+# (IPOPT's MUMPS) later, when a worker builds its first NLP, and reads these.  A
+# value the user set wins.  paper-fig6 from a cold folder: docs/performance.md.
+WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+
+
 def _worker_init(parent_pid: int) -> None:
-    """In each pool worker: end when the driver ``parent_pid`` dies.  The kernel's
-    parent-death signal (Linux) is immediate; the watch thread is the fallback (and
-    covers the parent having died before the signal was armed)."""
+    """In each pool worker: one thread per numerical library (:data:`WORKER_ENV`), and
+    end when the driver ``parent_pid`` dies.  The kernel's parent-death signal (Linux)
+    is immediate; the watch thread is the fallback (and covers the parent having died
+    before the signal was armed)."""
+    from threadpoolctl import threadpool_limits
+
+    for var, value in WORKER_ENV.items():
+        os.environ.setdefault(var, value)
+    if all(os.environ[var] == value for var, value in WORKER_ENV.items()):
+        threadpool_limits(1)
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
             import ctypes

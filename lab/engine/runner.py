@@ -66,6 +66,7 @@ class _Source:
     study: str
     role: str
     c: S.ControllerSpec | None
+    exclusive: bool = False
 
 
 class _Driver:
@@ -76,7 +77,11 @@ class _Driver:
     Its memory is bounded by the window, not by the number of cases: a result is
     stored as it arrives and then dropped (its trajectory with it); a callback gets the
     record read back from the store; a grid is a lazy :class:`_Source`; per case it
-    keeps only a 64-bit digest of the keys answered, to count stored cases once."""
+    keeps only a 64-bit digest of the keys answered, to count stored cases once.
+
+    An ``exclusive`` case (``[timing] exclusive``) runs with nothing else of the run
+    beside it: it is submitted only when no case is in flight, and none is submitted
+    while it runs.  The schedule changes, never a result."""
 
     def __init__(self, executor: cf.Executor, store: Store, progress, window: int | None):
         self.ex, self.store, self.bar, self.window = executor, store, progress, window
@@ -87,6 +92,7 @@ class _Driver:
         self.waiters: dict[str, list[Callable[[dict], None] | None]] = {}
         self.ready: deque = deque()
         self.answered: set[int] = set()  # digests of the keys computed or read this run
+        self.exclusive: set[str] = set()  # keys of the exclusive cases queued or in flight
         self.stats = RunStats()
 
     def _first_answer(self, key: str) -> bool:
@@ -98,7 +104,14 @@ class _Driver:
         return True
 
     def request(
-        self, desc, cb, study: str, role: str, c: S.ControllerSpec | None, priority=()
+        self,
+        desc,
+        cb,
+        study: str,
+        role: str,
+        c: S.ControllerSpec | None,
+        priority=(),
+        exclusive: bool = False,
     ) -> None:
         """Ask for the case ``desc``; ``cb(record)`` is called with its stored record
         (``cb`` None: nobody waits for it, the table reads it from the store)."""
@@ -109,17 +122,24 @@ class _Driver:
             self.descs[key] = desc
             self.seq += 1
             heapq.heappush(self.queue, (tuple(priority), self.seq, key))
+        if exclusive:
+            self.exclusive.add(key)
         self.waiters.setdefault(key, []).append(cb)
 
     def request_all(
-        self, descs: Iterable[dict], study: str, role: str, c: S.ControllerSpec | None, priority=()
+        self,
+        descs: Iterable[dict],
+        study: str,
+        role: str,
+        c: S.ControllerSpec | None,
+        priority=(),
+        exclusive: bool = False,
     ) -> None:
         """Ask for every case of ``descs``, drawn lazily when they are submitted, with
         no callback (as :meth:`request` with ``cb`` None, in this order)."""
         self.seq += 1
-        heapq.heappush(
-            self.queue, (tuple(priority), self.seq, _Source(iter(descs), study, role, c))
-        )
+        source = _Source(iter(descs), study, role, c, exclusive)
+        heapq.heappush(self.queue, (tuple(priority), self.seq, source))
 
     def _link(self, desc, study, role, c) -> str:
         key = case_key(desc)
@@ -142,13 +162,26 @@ class _Driver:
         self.ready.append((cb, rec))
         return True
 
+    def _may_submit(self, exclusive: bool) -> bool:
+        """May a case (``exclusive`` or not) start now?"""
+        if any(k in self.exclusive for k in self.inflight):
+            return False  # an exclusive case runs alone
+        return not (exclusive and self.inflight)
+
+    def _submit(self, key: str, desc: dict) -> None:
+        self.inflight[key] = self.ex.submit(run_case, desc)
+
     def _fill(self) -> None:
         while self.queue and (self.window is None or len(self.inflight) < self.window):
             _, _, item = self.queue[0]
             if isinstance(item, str):
+                if not self._may_submit(item in self.exclusive):
+                    return
                 heapq.heappop(self.queue)
-                self.inflight[item] = self.ex.submit(run_case, self.descs[item])
+                self._submit(item, self.descs[item])
                 continue
+            if not self._may_submit(item.exclusive):
+                return
             desc = next(item.descs, None)
             if desc is None:
                 heapq.heappop(self.queue)
@@ -158,7 +191,9 @@ class _Driver:
                 continue
             if key not in self.waiters:  # not already queued or in flight: submit now
                 self.descs[key] = desc
-                self.inflight[key] = self.ex.submit(run_case, desc)
+                if item.exclusive:
+                    self.exclusive.add(key)
+                self._submit(key, desc)
             self.waiters.setdefault(key, []).append(None)
 
     def run(self) -> None:
@@ -183,6 +218,7 @@ class _Driver:
 
     def _finish(self, key: str, fut: cf.Future) -> None:
         desc = self.descs.pop(key)
+        self.exclusive.discard(key)
         try:
             rec = fut.result()
         except BrokenProcessPool as err:
@@ -228,8 +264,9 @@ def plan_and_run(
     study and the run's statistics.
 
     Submission order (longest first, and the sequential bisection chains before the
-    probes that can wait): bound computations, then sampled controllers' cases before
-    continuous ones, bisection steps before coarse probes and grid trials."""
+    probes that can wait): the exclusive cases (``[timing] exclusive``), one at a time
+    with nothing beside them, then bound computations, then sampled controllers' cases
+    before continuous ones, bisection steps before coarse probes and grid trials."""
     from tqdm.auto import tqdm
 
     t0 = time.perf_counter()
@@ -284,15 +321,18 @@ def plan_and_run(
             base = base_desc(st, c, fingerprint, imp)
             static = static_columns(st, c, paper, imp)
             rank = 1 if kinds[(st.name, c.name, c.variant)] == "sampled" else 2
+            alone = st.timing is not None and c.name in st.timing.exclusive
+            if alone:
+                rank = -1  # first, one at a time, before anything runs beside them
             if st.search is None:
                 r.grids.append((static, base))
-                drv.request_all(grid_descs(base, st), st.name, "trial", c, (rank, 1))
+                drv.request_all(grid_descs(base, st), st.name, "trial", c, (rank, 1), alone)
             else:
                 search = Search(st.search)
                 row = {**static, "_search": search, "_recs": {}, "_asked": set()}
                 r.rows.append(row)
                 r.searches.append((c, search, row))
-                _advance(drv, st, c, search, row, base, rank)
+                _advance(drv, st, c, search, row, base, rank, alone)
     drv.run()
     bar.close()
     for r in runs:
@@ -314,10 +354,16 @@ def plan_and_run(
     return tables, drv.stats
 
 
-def _advance(drv: _Driver, st: S.Study, c, search: Search, row: dict, base: dict, rank) -> None:
-    """Request every case the search wants now; each answer advances it again."""
+def _advance(
+    drv: _Driver, st: S.Study, c, search: Search, row: dict, base: dict, rank, alone=False
+) -> None:
+    """Request every case the search wants now; each answer advances it again.
+
+    Probes of the same rank go breadth first: the first probe of every controller, then
+    the second of every one, and so on, so that the workers compile different
+    controllers' rollouts side by side rather than the same one twice at once."""
     stage = 0 if search.lo is not None else 1  # bisection steps before coarse probes
-    for k in search.wanted():
+    for i, k in enumerate(search.wanted()):
         if k in row["_asked"]:
             continue
         row["_asked"].add(k)
@@ -335,9 +381,11 @@ def _advance(drv: _Driver, st: S.Study, c, search: Search, row: dict, base: dict
                 drv.bar.total += len(row["_asked"]) - search.estimate()
                 drv.bar.refresh()
             else:
-                _advance(drv, st, c, search, row, base, rank)
+                _advance(drv, st, c, search, row, base, rank, alone)
 
-        drv.request({**base, "disturbance": dist}, on_probe, st.name, "probe", c, (rank, stage))
+        drv.request(
+            {**base, "disturbance": dist}, on_probe, st.name, "probe", c, (rank, stage, i), alone
+        )
 
 
 # --- the public face -----------------------------------------------------------------

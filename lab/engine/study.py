@@ -22,6 +22,8 @@ The schema, every key with its default (docs/study-schema.md has the same table)
                   force_N, duration_s (push: lists or grids, every pair is a case)
     [search]      low_Ns (0.0), high_Ns (30.0), resolution_Ns (0.1), probes (7)
     [bound]       enabled (false), params ({}: keywords of lab.recoverability_bound)
+    [timing]      latency ("ideal" | "one_period" | seconds), exclusive ([]:
+                  controllers whose trials run first, one at a time, alone)
     [[controller]] name (required), variant ("default" or the params as k=v),
                   params ({}), paper (name, if data/paper.toml has it), sweep ({}:
                   lists of values, one variant per combination)
@@ -138,9 +140,17 @@ class TimingSpec:
     """``[timing]``: the timing model of every trial (``latency`` of :func:`lab.simulate`:
     ``"ideal"``, ``"one_period"`` or seconds).  A study with a ``[timing]`` table also
     gets the real-time columns (``period_us``, ``solve_us_p99``, ``overruns``,
-    ``realtime``)."""
+    ``realtime``).
+
+    ``exclusive``: names of the study's controllers whose trials run with nothing else
+    of the run beside them (:class:`lab.engine.runner._Driver`), so that their measured
+    solve times are taken as on a robot, the controller alone on its processor.  On
+    this 2-core machine a thread is stopped for up to ~4 ms when both cores are busy
+    and not at all when one is idle (docs/realtime.md).  Only the schedule changes: not
+    the cases, their keys or anything simulated."""
 
     latency: str | float = "ideal"
+    exclusive: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -487,7 +497,7 @@ def from_dict(data: dict, file: str = "<dict>", default_name: str = "study") -> 
     output = sec("output", _output, top, fallback=OutputSpec())
     controllers = sec("controller", _controller_list, top, model, fallback=())
     imperfections = sec("imperfection", _imperfections, top, model, file, fallback=())
-    timing = sec("timing", _timing, top, file)
+    timing = sec("timing", _timing, top, file, controllers)
     top.finish()
     errors.raise_if_any()
     return Study(
@@ -526,8 +536,8 @@ def _plugins(s: _Table, file: str) -> tuple[str, ...]:
         return ()
 
 
-def _timing(top: _Table, file: str) -> TimingSpec | None:
-    """``[timing] latency = "ideal" | "one_period" | seconds``."""
+def _timing(top: _Table, file: str, controllers) -> TimingSpec | None:
+    """``[timing] latency = "ideal" | "one_period" | seconds``, ``exclusive = [names]``."""
     from lab.sim.imperfections import check_latency
 
     if "timing" not in top.data:
@@ -538,8 +548,17 @@ def _timing(top: _Table, file: str) -> TimingSpec | None:
         latency = check_latency(value)
     except ValueError as err:
         raise ValueError(f"{file}: [timing] {err}") from None
+    names = sorted({c.name for c in controllers or ()})
+    exclusive = t.get("exclusive", [], list)
+    for name in exclusive:
+        if name not in names:
+            t.bad(
+                "exclusive",
+                f"= {exclusive!r} is not allowed: {name!r} is not a controller of this study "
+                f"(its controllers: {', '.join(names) or 'none'})",
+            )
     t.finish()
-    return TimingSpec(latency=latency)
+    return TimingSpec(latency=latency, exclusive=tuple(dict.fromkeys(exclusive)))
 
 
 def _study_header(top: _Table, default_name: str) -> tuple[str, str, str, tuple[str, ...]]:
