@@ -169,6 +169,9 @@ class _Driver:
         return not (exclusive and self.inflight)
 
     def _submit(self, key: str, desc: dict) -> None:
+        # No write transaction stays open while a case runs (an in-process executor runs
+        # it inside submit): another run on the same folder can take the store between.
+        self.store.commit()
         self.inflight[key] = self.ex.submit(run_case, desc)
 
     def _fill(self) -> None:
