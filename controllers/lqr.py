@@ -75,7 +75,7 @@ def lqr_gain(model, Q=None, R=None) -> np.ndarray:
     """K of Eq. (2): :func:`care_gain` on ``model.linearize()``."""
     A, B = model.linearize()
     Qm, Rm = lqr_weights(model, Q, R)
-    return care_gain(np.array(A, dtype=float), np.array(B, dtype=float), Qm, Rm)
+    return care_gain(A, B, Qm, Rm)
 
 
 @register("lqr")

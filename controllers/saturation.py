@@ -57,6 +57,7 @@ class AnkleSaturation(Controller):
         for attr in ("nz", "period_s"):
             if hasattr(inner, attr):
                 setattr(self, attr, getattr(inner, attr))
+        self._numeric: Buffered | None = None  # clamp_numeric's compiled clamp, on first use
 
     def clamp(self, x, tau):
         """tau with its ankle entry clamped; CasADi expressions or numbers."""
@@ -66,7 +67,7 @@ class AnkleSaturation(Controller):
         """:meth:`clamp` of numbers, through one compiled Function evaluated in place:
         the same numbers bit for bit in a twentieth of the time (a sampled controller
         calls it every sample)."""
-        if getattr(self, "_numeric", None) is None:
+        if self._numeric is None:
             lo, hi = (np.array([v]) for v in self.foot_m)
             self._numeric = Buffered(_numeric_clamp(self.model), {2: lo, 3: hi})
         fn = self._numeric

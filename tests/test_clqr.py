@@ -120,8 +120,9 @@ def test_unconstrained_equals_discrete_lqr(model, ctrls, oracle, backend):
     for x in (after_impulse(model, 0.1), np.array([0.002, -0.003, 0.01, 0.02])):
         u, info = first_input(ctrls[backend], x)
         assert info["n_active"] == 0 and info["fallback"] == 0
-        # |u| ~ 1..30 N m; the QP's w = 0 is met to the solver's eps = 1e-8 on a
-        # Hessian ~100, so errors are ~1e-6 N m at most.
+        # |u| ~ 1..30 N m; w = 0 meets every bound here, so the controller takes it as
+        # the solution (no solver call) and u is -K x to rounding; 1e-5 N m is the
+        # backends' agreement criterion, kept should a solver be asked again.
         np.testing.assert_allclose(u, -oracle["K"] @ x, rtol=0, atol=1e-5)
 
 
@@ -261,3 +262,22 @@ def test_recovers_from_fig9_push(model, ctrls):
 def test_bad_parameters_name_themselves(model, params, name):
     with pytest.raises(ValueError, match=rf"{name} = .* is not allowed"):
         controllers.make("clqr", model, **params)
+
+
+def test_no_active_bound_calls_no_solver_and_w_is_zero(model, ctrls, oracle, monkeypatch):
+    """Where ``w = 0`` meets every bound the controller applies the discrete LQR input
+    itself: the back-end is not called (its solve would raise here), zero iterations
+    are recorded, and the input is ``-K x`` to rounding (the same Riccati solution);
+    an active state still reaches the solver."""
+    c = ctrls["osqp"]
+
+    def boom(*args, **kwargs):
+        raise AssertionError("the solver was called")
+
+    monkeypatch.setattr(c._qp_solver, "solve", boom)
+    x = np.array([0.002, -0.003, 0.01, 0.02])
+    u, info = first_input(c, x)
+    assert info["iterations"] == 0 and info["solver_ok"] == 1 and info["fallback"] == 0
+    np.testing.assert_allclose(u, -oracle["K"] @ x, rtol=1e-12, atol=1e-12)
+    with pytest.raises(AssertionError, match="the solver was called"):
+        first_input(c, active_state(model, "17Ns"))
