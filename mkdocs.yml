@@ -49,10 +49,13 @@ nav:
       - tracking: controllers/tracking.md
       - nmpc: controllers/nmpc.md
       - nmpc_rt: controllers/nmpc_rt.md
+      - wholebody (TALOS): controllers/wholebody.md
   - Studies:
       - The study schema: study-schema.md
       - Running studies: running.md
   - Results beside the paper: results.md
+  - A second world, MuJoCo: mujoco.md
+  - A humanoid, TALOS: humanoid.md
   - The bound: bound.md
   - The atlas: atlas.md
   - Robustness: robustness.md

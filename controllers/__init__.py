@@ -18,7 +18,7 @@ from controllers.registry import (
 )
 
 # Importing the modules fills the registry: first the lab's own controllers...
-from controllers import lqr, saturation, copr, copr_hip, tracking, clqr, nmpc, nmpc_rt  # noqa: E402,F401  isort: skip
+from controllers import lqr, saturation, copr, copr_hip, tracking, clqr, nmpc, nmpc_rt, wholebody  # noqa: E402,F401  isort: skip
 
 # ...then the installed plug-ins (entry-point group ``balance_lab.controllers``).
 load_entry_points()

@@ -2,7 +2,7 @@
 
 The gains come from SciPy's Riccati solvers, called exactly as python-control's
 ``lqr`` and ``dlqr`` call them (python-control without slycot, as installed here):
-the same numbers bit for bit (``tests/test_models.py`` checks it against
+the same numbers bit for bit (``tests/test_lqr.py`` checks it against
 ``control.lqr``), without importing ``scipy.signal``, which python-control pulls in
 and which costs 1.5 to 2.5 s at every start of a process on this machine.
 """

@@ -21,7 +21,7 @@ import inspect
 import math
 from collections.abc import Callable
 
-from lab.core.models import MODEL_PARAMS, make_model
+from lab.core.models import MODEL_PARAMS, ROBOTS, make_model
 from lab.core.plugins import is_plugin_file, load_plugins, resolve_plugin  # noqa: F401
 
 _REGISTRY: dict[str, Callable] = {}
@@ -36,10 +36,10 @@ def register(name: str, *, default_model: str = "double_pendulum"):
     CLI build that model for it.
     """
 
-    if default_model not in MODEL_PARAMS:
+    if default_model not in MODEL_PARAMS and default_model not in ROBOTS:
         raise ValueError(
             f"default_model = {default_model!r} is not allowed: choose one of "
-            f"{', '.join(MODEL_PARAMS)}"
+            f"{', '.join([*MODEL_PARAMS, *ROBOTS])}"
         )
 
     def deco(factory):
@@ -135,7 +135,14 @@ def _check_like_default(name: str, key: str, value, default) -> None:
 
 
 def make(name: str, model, **params):
-    """Build controller ``name`` for ``model``."""
+    """Build controller ``name`` for ``model``.  On a robot that names the controller it
+    is ``driven_by`` (TALOS: ``"wholebody"``), any other controller of the registry is
+    its template: ``make("copr", talos)`` is ``make("wholebody", talos, template="copr",
+    template_params=params)``."""
+    driver = getattr(model, "driven_by", None)
+    if driver is not None and name != driver:
+        _factory(name)  # an unknown name is named as such
+        return make(driver, model, template=name, template_params=params or None)
     factory = _factory(name)
     allowed = parameters(name)
     unknown = sorted(set(params) - set(allowed))

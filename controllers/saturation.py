@@ -16,8 +16,8 @@ import numpy as np
 
 from controllers.base import Command, Controller, Law, split_state
 from controllers.registry import make, register
+from lab.core.jit import Buffered, compile_function
 from lab.core.params import check_foot
-from lab.sim.rollout import Buffered, compile_function
 
 _NUMERIC: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> Function
 

@@ -5,13 +5,15 @@ use, from the layer that owns it (see the layout section of the README and
 ``tests/test_layers.py``)::
 
     lab.core      parameters, the paper's data, model builders, disturbances, failure
-    lab.sim       the controller protocol, rollouts, simulate, imperfections, metrics
+    lab.sim       simulate over its engines (lab, mujoco), rollouts, imperfections, metrics
     lab.trajopt   the spline transcription shared by the bound and the planners
     lab.analysis  the recoverability bound, analytic references, robustness, human fit
-    lab.engine    study schema, cases, executors, search, store, tables
+    lab.engine    study schema, the run session of every kind of study, cases,
+                  executors, search, store, tables
     lab.reports   export, plots, animations (render what the store holds)
     lab.cli       the ``balance-lab`` command, one module per command group
     lab.run       run studies, then write their reports (``lab.run_study``)
+    controllers   the controller protocol (``controllers/base.py``) and the registry
 """
 
 from __future__ import annotations

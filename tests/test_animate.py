@@ -242,3 +242,26 @@ def test_bad_animation_settings_are_refused(name, value, tmp_path):
     kw = {"fps": 20.0, "speed": 0.5, "t_end": 3.0, name: value}
     with pytest.raises(ValueError, match=rf"{name} = {value!r} is not allowed: it must be > 0"):
         cli_animate.animate("fig8", tmp_path, results=tmp_path / "r", **kw)
+
+
+def test_a_moving_foot_is_drawn_where_the_engine_put_it(dip):
+    """A MuJoCo frame's foot columns: the sole's corners sit where the engine's own
+    contact test puts them (z = lift - x sin(pitch) - h cos(pitch), the formula of
+    lab.sim.engines.mujoco_verdict), the box keeps its size, and the chain is drawn
+    turned by the foot's pitch and standing on the moved ankle."""
+    pitch, slip, lift, h = np.array([0.0, 0.3]), np.array([0.0, 0.02]), np.array([0.0, 0.01]), 0.02
+    out = A.foot_outline(pitch, slip, lift, (-0.1, 0.1), h)
+    # abs=1e-12 below: a rotation and a shift of numbers of order 0.1, round-off only
+    for k in range(2):
+        for corner, xc in ((0, -0.1), (1, 0.1)):  # heel, toe of the sole
+            z = lift[k] - xc * math.sin(pitch[k]) - h * math.cos(pitch[k])
+            assert out[k, 1, corner] == pytest.approx(z, abs=1e-12)
+        edges = np.hypot(*np.diff(out[k], axis=1))
+        assert edges == pytest.approx([0.2, h, 0.2, h], abs=1e-12)
+    frame = pd.DataFrame({"t_s": [0.0, 1.0], "q0_rad": [0.0, 0.1], "q1_rad": [0.0, 0.2],
+                          "cop_m": [0.0, 0.0], "foot_pitch_rad": pitch, "foot_slip_m": slip,
+                          "foot_lift_m": lift})  # fmt: skip
+    b = A.frame_body(dip, frame, "C0", "lqr", np.array([0.0, 1.0]), ankle_height_m=h)
+    want = hand_joints(np.array([0.1 + 0.3, 0.2])) + np.array([[0.02], [0.01]])
+    assert b.joints[1] == pytest.approx(want, abs=1e-12)
+    assert b.foot[1] == pytest.approx(out[1], abs=1e-12)

@@ -1,7 +1,7 @@
 """Tests of the atlas driver (lab.engine.atlas) and its report (lab.reports.atlas).
 
 A tiny atlas (the lean slice, 4 rays, a 30-interval kernel, lqr) run in-process: its
-table has the issue's columns, the kernel is point-symmetric, no controller exceeds it
+table has the required columns, the kernel is point-symmetric, no controller exceeds it
 beyond resolution plus the grid's error, a second run is served from the store
 bit for bit, and the report writes every file.  Oracles: the symmetry of the model and
 the kernel bound (a controller cannot beat the best admissible torque history).
@@ -14,7 +14,8 @@ import math
 import pandas as pd
 import pytest
 
-from lab.engine import atlas
+from lab.engine import atlas, runner
+from lab.engine.table import StudyTable
 from lab.reports.atlas import write_atlas
 
 TINY = """
@@ -44,8 +45,9 @@ def tiny(tmp_path_factory):
     path = folder / "tiny.toml"
     path.write_text(TINY)
     spec = atlas.load(path)
-    table, cover, stats = atlas.run_atlas(spec, out=folder / "out", jobs=1)
-    return spec, folder, table, cover, stats
+    results, stats = runner.execute([spec], out=folder / "out", jobs=1)
+    res = results[spec.name]
+    return spec, folder, res.table, res.extra["coverage"], stats
 
 
 def test_the_table_has_the_issues_columns(tiny):
@@ -61,7 +63,7 @@ def test_the_atlas_kernel_is_point_symmetric(tiny):
     table = tiny[2]
     k = table[table["controller"] == "kernel"].set_index("angle_rad")["scale"]
     for a in (0.0, math.pi / 2):
-        # 1 %: the issue's tolerance for the mirror-symmetric program
+        # 1 %: the required tolerance for the mirror-symmetric program
         assert k[a] == pytest.approx(k[a + math.pi], rel=0.01)
 
 
@@ -88,14 +90,15 @@ def test_coverage_is_the_polar_area_ratio(tiny):
 
 def test_a_second_run_is_served_from_the_store(tiny):
     spec, folder, table, _, _ = tiny
-    again, _, stats = atlas.run_atlas(spec, out=folder / "out", jobs=1)
+    again, stats = runner.execute([spec], out=folder / "out", jobs=1)
     assert stats.computed == 0 and stats.from_store > 0
-    pd.testing.assert_frame_equal(again, table)
+    pd.testing.assert_frame_equal(again[spec.name].table, table)
 
 
 def test_the_report_writes_every_file(tiny):
     spec, folder, table, cover, stats = tiny
-    out = write_atlas(spec, table, cover, stats, folder / "report")
+    res = StudyTable(table, kind="atlas", extra={"coverage": cover})
+    out = write_atlas(spec, res, folder / "report", stats)
     for name in ("table.csv", "coverage.csv", "summary.md", "manifest.json", "coverage.png"):
         assert (out / name).exists(), name
     assert (out / "atlas-lean.png").exists()

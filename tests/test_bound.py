@@ -107,7 +107,7 @@ def test_torques_reproduce_the_motion_between_grid_points(fig4, base):
 
 def test_dense_check_finds_what_a_coarse_grid_hides(fig4):
     """On 20 intervals of degree 4 with 5 constraint points and no added points, the
-    normal force goes negative between the points (-16 N: the issue's warning); the
+    normal force goes negative between the points (-16 N: the known pitfall); the
     default added points bring every scaled row back within check_tol."""
     grid = dict(intervals=20, degree=4, points_per_interval=5)
     hidden = recoverability_bound(fig4, **grid, refine_rounds=0, warm_start=None)
@@ -163,7 +163,7 @@ def test_closed_forms_match_shooting_and_the_lip():
     )
     w = math.sqrt(m * G * l / I)
     assert rp.linear_impulse(FOOT_D) == pytest.approx(I * w * FOOT_D / (l * lever), rel=1e-12)
-    assert rp.linear_impulse(FOOT_D) == pytest.approx(16.88, abs=0.005)  # the issue's ~17 N s
+    assert rp.linear_impulse(FOOT_D) == pytest.approx(16.88, abs=0.005)  # the LIP's ~17 N s
     # A point mass on a massless 1 m leg: the LIP's m w d at first order.
     assert lip_capture_impulse(70.0, 1.0, FOOT_D) == pytest.approx(70 * math.sqrt(G) * 0.1)
     assert lip_capture_impulse(70.0, 1.0, FOOT_D) == pytest.approx(21.9, abs=0.05)
@@ -363,63 +363,22 @@ def test_bad_arguments_are_refused(fig4):
         recoverability_bound(_point_mass(), (0, 1.0), hip_locked=True)
 
 
-@pytest.mark.parametrize("hip_locked", [False, True])
-def test_assembled_derivatives_equal_casadis_own(fig4, hip_locked):
-    """IPOPT's ``jac_g`` and ``hess_lag`` are assembled point by point
-    (``_Problem._functions``); the oracle is CasADi's own MX derivatives of the same
-    rows, on a small grid with dense-check points added, at a random point with random
-    multipliers (the friction cone on, so every row kind is there)."""
-    import casadi as ca
-
-    from lab.analysis import bound as B
-    from lab.trajopt.transcription import impulse_velocity, path_function
-
-    setup = B._setup(
-        fig4, (-0.1, 0.1), friction=0.8, joint_range_rad=None, torque_limit_Nm=1000.0,
-        hip_locked=hip_locked, min_normal_N=None, torso_above_horizontal=None,
-        horizon_s=1.0, intervals=5, degree=3, points_per_interval=None, check_tol=1e-3,
-        criteria=None,
-    )  # fmt: skip
-    free = setup["free"]
-    S = np.eye(fig4.nq)[:, free]
-    fn, lb, ub = path_function(
-        fig4, setup["foot"], setup["friction"], setup["min_normal"], setup["limits"],
-        setup["ranges"], setup["torso"], setup["mg"],
-    )  # fmt: skip
-    v_unit = impulse_velocity(fig4, free=free)[free]
-    prob = B._Problem(fig4, setup["d"], S, v_unit, fn, lb, ub, None)
-    extra = np.array([[0, 0.3], [3, 0.77], [3, 0.1]])
-    g, funcs = prob._functions(extra)
-    rng = np.random.default_rng(7)
-    x = rng.normal(size=prob.w.size1())
-    lam = rng.normal(size=g.size1())
-    _, J = funcs["jac_g"](x, ca.DM.zeros(0, 1))
-    H = funcs["hess_lag"](x, ca.DM.zeros(0, 1), 0.7, lam)
-    J_ref = ca.Function("J", [prob.w], [ca.jacobian(g, prob.w)])(x)
-    lag = 0.7 * -prob.P + ca.dot(ca.DM(lam), g)
-    H_ref = ca.Function("H", [prob.w], [ca.triu(ca.hessian(lag, prob.w)[0])])(x)
-    # the same products summed in another order: round-off only (entries up to ~450)
-    np.testing.assert_allclose(np.array(J), np.array(J_ref), rtol=1e-10, atol=1e-10)
-    np.testing.assert_allclose(np.array(H), np.array(H_ref), rtol=1e-10, atol=1e-9)
-    assert np.abs(np.array(H)).max() > 1.0  # the comparison is not between zeros
-
-
 def test_a_process_that_solved_the_bound_leaves_no_jit_folder(tmp_path):
     """The bound's compiled point functions (lab.trajopt.derivatives) are dropped at exit
-    before the JIT folder is removed (lab.sim.rollout): nothing is left in the temp dir.
+    before the JIT folder is removed (lab.core.jit): nothing is left in the temp dir.
     The oracle is the file system after the process ends."""
     import os
     import subprocess
     import sys
 
-    from lab.sim.rollout import jit_enabled
+    from lab.core.jit import jit_enabled
 
     if not jit_enabled():
         pytest.skip("no C compiler: nothing is compiled")
     code = (
         "import lab\n"
-        "from lab.sim import rollout\n"
-        "print(rollout._JIT_DIR)\n"
+        "from lab.core import jit\n"
+        "print(jit.JIT_DIR)\n"
         "lab.recoverability_bound(lab.double_pendulum(), intervals=6, warm_start=None)\n"
     )
     env = {**os.environ, "TMPDIR": str(tmp_path)}

@@ -260,3 +260,36 @@ def test_bench_study_times_cold_runs_of_a_study(tmp_path, capsys):
         bench.bench_study("no-such-study", 1)
     assert cli.main(["bench", "--study", str(p), "--repeats", "0"]) == 2
     assert "--repeats = 0 is not allowed" in capsys.readouterr().err
+
+
+def test_max_impulse_offers_the_registered_engines_and_refuses_others(capsys):
+    from lab.sim.engines import ENGINES
+
+    parser = cli.build_parser()
+    assert parser.parse_args(["max-impulse", "lqr"]).engine == "lab"
+    for name in ENGINES:
+        assert parser.parse_args(["max-impulse", "lqr", "--engine", name]).engine == name
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["max-impulse", "lqr", "--engine", "bullet"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "--engine" in err and "'bullet'" in err and "'mujoco'" in err
+
+
+def test_the_terminal_table_leaves_a_missing_number_empty(capsys):
+    import math
+
+    import pandas as pd
+
+    from lab.cli.studies import _print_table
+
+    _print_table(
+        pd.DataFrame(
+            {"controller": ["lqr", "copr"], "paper_max_impulse_Ns": [math.nan, 23.0]}
+        )
+    )
+    out = capsys.readouterr().out
+    assert "nan" not in out.lower()
+    lqr = next(line for line in out.splitlines() if line.startswith("lqr"))
+    assert lqr.split() == ["lqr"]  # its paper cell is empty
+    assert "23" in out

@@ -8,7 +8,8 @@ input-condensed problem, the model's exact Eq. (5) ankle range, and the paper.
 
 from __future__ import annotations
 
-import cvxpy
+import warnings
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -168,7 +169,7 @@ def test_backends_agree_with_active_constraint(model, ctrls, key):
     for backend in BACKENDS[1:]:
         u, info = first_input(ctrls[backend], x0)
         assert info["solver_ok"] == 1 and info["fallback"] == 0
-        # The issue's agreement criterion: 1e-5 relative to the largest torque; the
+        # The back-ends' agreement criterion: 1e-5 relative to the largest torque; the
         # solvers run at eps = 1e-8 (OSQP polished, Clarabel interior point).
         np.testing.assert_allclose(u, ref, rtol=0, atol=1e-5 * np.abs(ref).max())
 
@@ -187,7 +188,7 @@ def test_terminal_cost_is_what_stabilizes_a_one_second_horizon(oracle):
 
     rho_none = max(abs(np.linalg.eigvals(Ad - Bd @ rh_gain(np.zeros((4, 4))))))
     rho_P = max(abs(np.linalg.eigvals(Ad - Bd @ rh_gain(P))))
-    assert rho_none > 1.0  # the issue measured 1.027
+    assert rho_none > 1.0  # 1.027 at Fig. 4's weights
     assert rho_P < 1.0
     # P is the recursion's fixed point, so the gain is the LQR gain to rounding.
     np.testing.assert_allclose(rh_gain(P), K, rtol=1e-6)
@@ -211,16 +212,18 @@ def test_solver_failure_falls_back_to_saturated_lqr(model):
     assert (tr.info["fallback"] >= 1 - tr.info["solver_ok"]).all()
 
 
-def test_cvxpy_exception_falls_back(model, ctrls, monkeypatch):
-    c = ctrls["cvxpy-clarabel"]
-
-    def boom(*args, **kwargs):
-        raise cvxpy.error.SolverError("forced")
-
-    monkeypatch.setattr(c._qp_solver.problem, "solve", boom)
+@pytest.mark.parametrize("backend", BACKENDS[1:])
+def test_an_unsolved_cvxpy_sample_falls_back(model, backend):
+    """The cvxpy back-ends stopped after one iteration: the sample records the solver's
+    status (7, user_limit) and applies the saturated LQR torque.  (A solver raising
+    is caught in controllers.clqr_qp and reported as status -1: tests/test_clqr_qp.py.)"""
+    c = controllers.make("clqr", model, backend=backend, max_iter=1)
     x = after_impulse(model, 17.0)
-    u, info = first_input(c, x)
-    assert info["fallback"] == 1 and info["status_code"] == -1
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # cvxpy: "may be inaccurate"
+        u, info = first_input(c, x)
+    assert (info["solver_ok"], info["fallback"], info["status_code"]) == (0.0, 1.0, 7.0)
+    assert np.isnan(info["tau0_qp"])
     np.testing.assert_array_equal(u, c.fallback_torque(x))
 
 
@@ -264,20 +267,17 @@ def test_bad_parameters_name_themselves(model, params, name):
         controllers.make("clqr", model, **params)
 
 
-def test_no_active_bound_calls_no_solver_and_w_is_zero(model, ctrls, oracle, monkeypatch):
+def test_no_active_bound_calls_no_solver_and_w_is_zero(model, oracle):
     """Where ``w = 0`` meets every bound the controller applies the discrete LQR input
-    itself: the back-end is not called (its solve would raise here), zero iterations
-    are recorded, and the input is ``-K x`` to rounding (the same Riccati solution);
-    an active state still reaches the solver."""
-    c = ctrls["osqp"]
-
-    def boom(*args, **kwargs):
-        raise AssertionError("the solver was called")
-
-    monkeypatch.setattr(c._qp_solver, "solve", boom)
+    itself.  A controller whose solver stops after one iteration (unsolved on any
+    active problem) shows it: there the sample is solved, with zero iterations and no
+    fallback, and the input is ``-K x`` to rounding (the same Riccati solution); an
+    active state reaches the solver and falls back."""
+    c = controllers.make("clqr", model, max_iter=1)
     x = np.array([0.002, -0.003, 0.01, 0.02])
     u, info = first_input(c, x)
     assert info["iterations"] == 0 and info["solver_ok"] == 1 and info["fallback"] == 0
+    assert info["n_active"] == 0
     np.testing.assert_allclose(u, -oracle["K"] @ x, rtol=1e-12, atol=1e-12)
-    with pytest.raises(AssertionError, match="the solver was called"):
-        first_input(c, active_state(model, "17Ns"))
+    _, info = first_input(c, active_state(model, "17Ns"))
+    assert info["iterations"] == 1 and info["fallback"] == 1

@@ -1,4 +1,5 @@
-"""controllers.copr (Eqs. 2-10), controllers.lqr (Eq. 2) and the ankle saturation."""
+"""controllers.copr, the CoP regulator (Eqs. 2-10); the LQR and the ankle saturation have
+their own files (tests/test_lqr.py, tests/test_saturation.py)."""
 
 import casadi as ca
 import numpy as np
@@ -112,37 +113,11 @@ def test_both_eq4_readings_give_the_desired_cm_acceleration(dip, reading):
 
 def test_printed_eq4_reading_collapses_where_least_norm_survives(dip):
     """An independent implementation measured the printed reading failing at ~1.5 Ns
-    and the least-norm one surviving 22-25 Ns (issue 3); the default reproduces the
+    and the least-norm one surviving 22-25 Ns; the default reproduces the
     paper."""
     printed = controllers.make("copr", dip, cm_reading="printed")
     assert not lab.simulate(dip, printed, lab.Impulse(5.0)).recovered
     assert lab.simulate(dip, controllers.make("copr", dip), lab.Impulse(20.0)).recovered
-
-
-def test_lqr_sat_keeps_the_cop_exactly_in_the_foot(dip):
-    sat = controllers.make("lqr_sat", dip)
-    tr = lab.simulate(dip, sat, lab.Impulse(12.0), t_final=2.0)
-    # the clamp uses the plant's own Eq. (5): only rounding separates it from the edge
-    assert np.abs(tr.monitor["cop_min"]).max() <= 0.1 + 1e-9
-    assert np.abs(tr.monitor["cop_max"]).max() <= 0.1 + 1e-9
-    assert np.abs(tr.info["tau0_unclamped"]).max() > np.abs(tr.tau[:, 0]).max()  # it clamped
-    free = lab.simulate(dip, controllers.make("lqr", dip), lab.Impulse(12.0), t_final=2.0)
-    assert free.failure == "cop"
-
-
-def test_lqr_sat_wraps_any_controller(dip):
-    """A wrapper, not a subclass: around copr it changes nothing while copr keeps its
-    own CoP inside the foot."""
-    from controllers.saturation import AnkleSaturation
-
-    inner = controllers.make("copr", dip)
-    wrapped = AnkleSaturation(inner)
-    assert wrapped.kind == "continuous" and wrapped.nz == inner.nz
-    a = lab.simulate(dip, inner, lab.Impulse(8.0), t_final=1.0)
-    b = lab.simulate(dip, wrapped, lab.Impulse(8.0), t_final=1.0)
-    # copr's CoP stays within 1 mm of the foot; where it touches the edge the clamp may
-    # shave rounding off the ankle torque, hence a tolerance far below any dynamics
-    np.testing.assert_allclose(a.q, b.q, atol=1e-6)
 
 
 @pytest.mark.parametrize(

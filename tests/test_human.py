@@ -5,15 +5,16 @@ lab.analysis.human.EXAMPLE_TRUTH), the known noise level of a constructed signal
 noise-free recording that a correct fit must reproduce exactly.
 """
 
-import argparse
 import math
 
+import matplotlib.colors
+import matplotlib.image
 import numpy as np
 import pandas as pd
 import pytest
 
 from lab.analysis import human
-from lab.cli import human as cli_human
+from lab.cli import build_parser, main
 from lab.reports.plots import human_fit
 
 
@@ -31,13 +32,19 @@ def fit(tmp_path_factory):
 
 
 def test_table_ii_model_and_gains(fig10):
-    model, ctrl = human._default_pair()
+    """The model and the controller of Fig. 10 carry Table II's numbers as the paper
+    prints them (25 kg, 45 kg, 0.9 m, 0.5 m; k_CMp 100, k_CMd 5, k_CoP 100, K_tau
+    diag[1e4, 1e4]; the push 205 N for 0.1 s)."""
+    model = human.table_ii_model()
+    ctrl = human.table_ii_controller(model)
     masses = [link.mass_kg for link in model.params.links]
     lengths = [link.length_m for link in model.params.links]
-    assert masses == [25.0, 45.0] and lengths == [0.9, 0.5]  # Table II
+    assert masses == [25.0, 45.0] and lengths == [0.9, 0.5]
+    assert ctrl.model is model
     assert (ctrl.k_CMp, ctrl.k_CMd, ctrl.k_CoP) == (100.0, 5.0, 100.0)
-    np.testing.assert_array_equal(np.diag(ctrl.K_tau), [1e4, 1e4])
-    assert fig10["summary"]["force_N"] * fig10["summary"]["duration_s"] == pytest.approx(20.5)
+    np.testing.assert_array_equal(ctrl.K_tau, np.diag([1e4, 1e4]))
+    s = fig10["summary"]
+    assert (s["force_N"], s["duration_s"]) == (205.0, 0.1)
 
 
 def test_fig10_recovers_with_the_hip_strategy(fig10):
@@ -89,7 +96,20 @@ def test_fit_error_is_the_noise(fit):
     for name, sd in human.EXAMPLE_NOISE.items():
         assert f.rms[name] == pytest.approx(sd, rel=0.15), name
     assert 0.6 < f.reduced_chi2 < 1.4
-    assert png.exists() and png.stat().st_size > 10_000  # a real plot was written
+
+
+def test_the_fit_plot_draws_each_channel_its_simulation_and_its_error(fit):
+    """The PNG holds one column of panels per channel (three here: 12 x 5 inches) with
+    the simulation's line (matplotlib's C0 blue) and the fit error's (C3 red)."""
+    f, png = fit
+    img = matplotlib.image.imread(png)[:, :, :3]
+    h, w = img.shape[:2]
+    assert w / h == pytest.approx(12 / 5, rel=0.02)  # rounding of the pixel sizes
+    assert len(f.recording.channels) == 3
+    for hex_colour in ("#1f77b4", "#d62728"):
+        rgb = np.array(matplotlib.colors.to_rgb(hex_colour))
+        near = np.abs(img - rgb).max(axis=2) < 0.02  # antialiasing blends edge pixels
+        assert near.sum() > 1000, hex_colour  # lines, not a stray pixel
 
 
 def test_noise_free_recording_is_fitted_exactly(tmp_path):
@@ -151,10 +171,11 @@ def test_bad_recordings_are_refused_with_the_reason(tmp_path, text, match):
             human.load_recording(p)
 
 
-def test_cli_parses():
-    parser = argparse.ArgumentParser()
-    sub = parser.add_subparsers(dest="command")
-    cli_human.add_cli(sub)
-    args = parser.parse_args(["compare-human", "rec.csv", "--out", "x.png", "--baseline"])
+def test_cli_parses_and_refuses_a_bad_recording_without_a_traceback(tmp_path, capsys):
+    args = build_parser().parse_args(["compare-human", "rec.csv", "--out", "x.png", "--baseline"])
     assert (args.file, args.out, args.baseline) == ("rec.csv", "x.png", True)
-    assert args.func is cli_human._cli
+    bad = write(tmp_path, "t_s,ankle_rad\n0,0\n1,0\n")
+    assert main(["compare-human", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("balance-lab: error:") and "missing column(s) ['hip_rad']" in err
+    assert "Traceback" not in err

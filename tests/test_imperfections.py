@@ -180,7 +180,7 @@ def test_compiled_measurement_equals_the_python_loop(
 ):
     """Two implementations of the imperfect trial: the compiled one (delay line and
     noise inside a CasADi rollout) and the Python loop over control samples."""
-    sim = importlib.import_module("lab.sim.simulate")  # the module; lab.simulate: the function
+    sim = importlib.import_module("lab.sim.engines.lab")  # the lab engine's module
     fast = lab.simulate(dip, copr, push, t_final=2.0, sensing=sensing, actuation=actuation)
     monkeypatch.setattr(sim, "COMPILED_MEASUREMENT", False)
     slow = lab.simulate(dip, copr, push, t_final=2.0, sensing=sensing, actuation=actuation)

@@ -53,13 +53,47 @@ def locked(fig4):
 
 
 # --------------------------------------------------------------------------------------
+# one program, one result type
+# --------------------------------------------------------------------------------------
+def test_the_bound_and_the_kernel_take_the_programs_keywords_with_one_default():
+    """Both take every keyword of the recovery program, keyword-only beside the foot,
+    with the same defaults (written once: ``lab.analysis.recovery.PROGRAM_KEYWORDS``)."""
+    import inspect
+
+    from lab.analysis.recovery import PROGRAM_KEYWORDS, recovery_program
+
+    bound = inspect.signature(recoverability_bound).parameters
+    ray = inspect.signature(kernel_ray).parameters
+    program = inspect.signature(recovery_program).parameters
+    for name in PROGRAM_KEYWORDS:
+        assert name in program, name
+        assert bound[name].default == ray[name].default, name
+
+
+def test_the_bounds_result_is_the_kernels_type_with_its_direction(fig4, bound30):
+    """A BoundResult is a RecoveryResult whose direction is the impulse ray and whose
+    scale is the impulse; both summaries have the same lines after the first."""
+    from lab.analysis.kernel import KernelResult
+    from lab.analysis.motion import RecoveryResult
+
+    assert isinstance(bound30, RecoveryResult) and not isinstance(bound30, KernelResult)
+    assert bound30.impulse_Ns == bound30.scale
+    np.testing.assert_allclose(bound30.direction, impulse_direction(fig4), rtol=1e-12)
+    np.testing.assert_allclose(bound30.x0[2:], bound30.v0, rtol=1e-6)  # the start knot
+    lines = bound30.summary().splitlines()
+    assert "impulse at link 1 at 0.5" in lines[0]
+    assert lines[1].startswith("discretization: ") and lines[3].startswith("dense check (")
+    assert lines[-1].startswith("start state x0 = ")
+
+
+# --------------------------------------------------------------------------------------
 # the bound is the impulse ray
 # --------------------------------------------------------------------------------------
 def test_the_impulse_ray_is_the_bound(fig4, bound30):
     bound = bound30
     ray = kernel_ray(fig4, impulse_direction(fig4), intervals=30, warm_start_scale=15.0)
     assert ray.success, ray.status
-    # 0.5 %: the issue's tolerance; the same program from the same guess agrees to rounding
+    # 0.5 %: the required tolerance; the same program from the same guess agrees to rounding
     assert ray.scale == pytest.approx(bound.impulse_Ns, rel=0.005)
     np.testing.assert_allclose(ray.x0[2:], bound.v0, rtol=0.005)  # the same start state
 
@@ -72,7 +106,7 @@ def test_the_torso_middle_push_ray_of_the_push_slice_is_the_bound(fig4, bound30)
     ray = kernel_ray(fig4, d, intervals=30)
     bound = bound30
     impulse = ray.scale * d[2] / unit[2]
-    # 0.5 %: the issue's tolerance (a differently scaled variable, another local optimum)
+    # 0.5 %: the required tolerance (a differently scaled variable, another local optimum)
     assert impulse == pytest.approx(bound.impulse_Ns, rel=0.005)
 
 
@@ -83,7 +117,7 @@ def test_the_torso_middle_push_ray_equals_paper_fig6s_bound_on_the_default_grid(
     scale = 15.0 * impulse_direction(fig4)[2] / d[2]  # the bound's 15 N s guess, on this ray
     ray = kernel_ray(fig4, d, warm_start="copr", warm_start_scale=scale)
     impulse = ray.scale * d[2] / impulse_direction(fig4)[2]
-    assert impulse == pytest.approx(bound.impulse_Ns, rel=0.005)  # 0.5 %: the issue's
+    assert impulse == pytest.approx(bound.impulse_Ns, rel=0.005)  # 0.5 %: the required tolerance
 
 
 # --------------------------------------------------------------------------------------
@@ -98,7 +132,7 @@ def test_the_kernel_is_point_symmetric(fig4, slice_name, angle, hip_locked):
     a = kernel_ray(fig4, slice_direction(fig4, slice_name, angle), **kw)
     b = kernel_ray(fig4, slice_direction(fig4, slice_name, angle + math.pi), **kw)
     assert a.success and b.success, (a.status, b.status)
-    # 1 %: the issue's tolerance; the program is mirror symmetric, only IPOPT's path is not
+    # 1 %: the required tolerance; the program is mirror symmetric, only IPOPT's path is not
     assert a.scale == pytest.approx(b.scale, rel=0.01)
 
 
@@ -111,7 +145,7 @@ def test_hip_locked_program_matches_the_braking_construction(fig4, locked, deg):
     ref = locked.ray_scale(d[0], d[2])
     res = kernel_ray(fig4, d, hip_locked=True, intervals=60)
     assert res.success, res.status
-    # 1 %: the issue's tolerance; the 3 s horizon alone costs ~3 e^(-w T) = 0.09 %
+    # 1 %: the required tolerance; the 3 s horizon alone costs ~3 e^(-w T) = 0.09 %
     assert res.scale == pytest.approx(ref, rel=0.01)
     # and the program, a lower estimate, does not beat the exact boundary (0.1 %: IPOPT's
     # tolerance and the dense check's 1e-3 slack)
@@ -128,7 +162,7 @@ def test_hip_locked_program_matches_the_construction_on_every_lean_ray(fig4, loc
         assert res.success, (k, res.status)
         worst = max(worst, abs(res.scale / locked.ray_scale(d[0], d[2]) - 1.0))
         prev = res
-    assert worst < 0.01  # 1 %: the issue's tolerance
+    assert worst < 0.01  # 1 %: the required tolerance
 
 
 def test_the_braking_construction_gives_back_the_exact_impulse_bound(fig4, locked):
@@ -208,7 +242,7 @@ def test_a_neighbour_of_another_program_warm_starts_from_its_motion_only(fig4):
     for prev in (coarse, other_foot):
         res = kernel_ray(fig4, d1, intervals=30, warm_start=prev)
         assert res.success, res.status
-        # 0.5 %: the issue's tolerance (another start, possibly another local optimum)
+        # 0.5 %: the required tolerance (another start, possibly another local optimum)
         assert res.scale == pytest.approx(cold.scale, rel=0.005)
 
 

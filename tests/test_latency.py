@@ -301,7 +301,7 @@ def test_max_impulse_latency_flag(tmp_path, capsys):
 def test_the_real_time_columns_join_only_tables_with_timing(tmp_path):
     """A one-case grid study with and without ``[timing]``: the real-time columns and
     the latency appear only with it; without it the table keeps its old columns."""
-    from lab.engine import runner
+    from lab import run
 
     plain = _small()
     timed = S.from_dict(
@@ -312,7 +312,7 @@ def test_the_real_time_columns_join_only_tables_with_timing(tmp_path):
             "timing": {"latency": "one_period"},
         }
     )
-    tables, _ = runner.run_studies([plain, timed], out=tmp_path, jobs=1)
+    tables, _ = run.run_studies([plain, timed], out=tmp_path, jobs=1, write=False)
     a, b = tables["small-rt"], tables["small-rt-timed"]
     for col in ("latency", *T.REALTIME_COLUMNS):
         assert col not in a.columns and col in b.columns
@@ -401,17 +401,17 @@ def test_exclusive_cases_run_first_with_nothing_beside_them(tmp_path):
     flight and nothing joins it, all of them before any other case, even with no
     window on the submissions; the table is the one without the key, case keys
     included (only the schedule changes)."""
-    from lab.engine import runner
+    from lab import run
 
     ex = Recording()
-    tables, _ = runner.run_studies(
-        [_searched(["lqr"])], out=tmp_path / "alone", executor=ex, window=None
+    tables, _ = run.run_studies(
+        [_searched(["lqr"])], out=tmp_path / "alone", executor=ex, window=None, write=False
     )
     lqr_at = [i for i, names in enumerate(ex.seen) if "lqr" in names]
     assert lqr_at and all(ex.seen[i] == ("lqr",) for i in lqr_at)
     assert lqr_at == list(range(len(lqr_at)))  # first, before any lqr_sat case
     assert any(len(names) > 1 for names in ex.seen)  # the others did run side by side
-    free, _ = runner.run_studies([_searched()], out=tmp_path / "free", jobs=1)
+    free, _ = run.run_studies([_searched()], out=tmp_path / "free", jobs=1, write=False)
     a, b = tables["small-alone"], free["small-alone"]
     assert T.table_equal(a, b, ignore=())
     assert list(a["case_key"]) == list(b["case_key"])

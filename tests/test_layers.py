@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # Lowest first.  A prefix names a package and everything in it.
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("lab.core",),  # parameters, the paper's data, model builders, disturbances, failure
-    ("lab.sim",),  # the controller protocol, rollouts, simulate, imperfections, metrics
+    ("lab.sim",),  # simulate over its engines, rollouts, sampling, imperfections, metrics
     ("lab.trajopt",),  # the spline transcription and the recovery planner
     ("controllers",),  # one file per controller, the registry
     ("lab.analysis",),  # the bound, analytic references, robustness, the human fit

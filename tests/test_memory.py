@@ -20,7 +20,7 @@ from lab.engine import study as S
 from lab.engine import table as T
 from lab.engine.cases import run_case
 from lab.engine.plan import base_desc, grid_disturbances
-from lab.engine.runner import run_studies
+from lab.run import run_studies
 
 
 def _study(folder, n: int) -> S.Study:
@@ -44,7 +44,7 @@ def _peak_MB(st: S.Study, out, record) -> float:
     gc.collect()
     tracemalloc.start()
     try:
-        tables, stats = run_studies([st], out=out, executor=Canned(record), window=4)
+        tables, stats = run_studies([st], out=out, executor=Canned(record), window=4, write=False)
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
@@ -72,8 +72,8 @@ def test_the_driver_memory_of_a_long_sweep_is_flat(tmp_path, record, monkeypatch
 
 def test_a_resumed_sweep_reads_every_case_from_the_store_and_gives_the_same_table(tmp_path, record):
     st = _study(tmp_path, 300)
-    first, s1 = run_studies([st], out=tmp_path, executor=Canned(record), window=4)
-    again, s2 = run_studies([st], out=tmp_path, executor=Canned(record), window=4)
+    first, s1 = run_studies([st], out=tmp_path, executor=Canned(record), window=4, write=False)
+    again, s2 = run_studies([st], out=tmp_path, executor=Canned(record), window=4, write=False)
     assert (s1.computed, s1.from_store) == (300, 0)
     assert (s2.computed, s2.from_store) == (0, 300)
     assert T.table_equal(first["memory"], again["memory"])
@@ -84,9 +84,9 @@ def test_a_grid_table_in_chunks_equals_the_table_in_one_piece(tmp_path, record, 
     """The oracle is the table of one from_records call (a chunk larger than the grid,
     the way every grid table was built before chunking)."""
     st = _study(tmp_path, 50)
-    whole, _ = run_studies([st], out=tmp_path, executor=Canned(record), window=4)
+    whole, _ = run_studies([st], out=tmp_path, executor=Canned(record), window=4, write=False)
     monkeypatch.setattr(T, "TABLE_CHUNK", 7)  # 8 chunks, the last one short
-    chunked, stats = run_studies([st], out=tmp_path, executor=Canned(record), window=4)
+    chunked, stats = run_studies([st], out=tmp_path, executor=Canned(record), window=4, write=False)
     assert stats.from_store == 50
     assert T.table_equal(whole["memory"], chunked["memory"], ignore=())
     pd.testing.assert_frame_equal(whole["memory"], chunked["memory"], check_exact=True)
@@ -140,8 +140,8 @@ def test_two_studies_sharing_a_grid_compute_and_count_each_case_once(tmp_path, r
     path = tmp_path / "twin.toml"
     path.write_text(STUDY.format(stop=0.099).replace('name = "memory"', 'name = "twin"'))
     b = S.load(path)
-    tables, s1 = run_studies([a, b], out=tmp_path, executor=Canned(record), window=4)
-    _, s2 = run_studies([a, b], out=tmp_path, executor=Canned(record), window=4)
+    tables, s1 = run_studies([a, b], out=tmp_path, executor=Canned(record), window=4, write=False)
+    _, s2 = run_studies([a, b], out=tmp_path, executor=Canned(record), window=4, write=False)
     assert (s1.computed, s1.from_store) == (100, 0)
     assert (s2.computed, s2.from_store) == (0, 100)
     assert list(tables["memory"]["case_key"]) == list(tables["twin"]["case_key"])

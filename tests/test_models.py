@@ -1,16 +1,12 @@
-"""lab.core.models: the chain builder against a hand derivation, finite differences and
-the paper's published LQR gain."""
+"""lab.core.models: the chain builder against a hand derivation and finite differences
+(the paper's published LQR gain: tests/test_lqr.py)."""
 
 import math
 
-import control
 import numpy as np
 import pytest
 
 import lab
-from controllers.clqr import zoh
-from controllers.lqr import dare_gain, lqr_gain
-from lab.core.paper import paper_data
 from lab.core.params import ChainParams, Link
 
 G = 9.81
@@ -143,36 +139,6 @@ def test_linearize_matches_finite_differences(asym):
     # 1e-6: central differences of a smooth function at h = 1e-6 (see above)
     np.testing.assert_allclose(A, A_fd, atol=1e-6)
     np.testing.assert_allclose(B, B_fd, atol=1e-6)
-
-
-def test_lqr_gain_equals_paper_K_LQR(fig4):
-    """Section III: Fig. 4's model with Q = diag(1e4, 1e6, 1, 10), R = diag(100, 100)
-    gives the published K_LQR; the paper prints four significant digits, so 0.1 %."""
-    K_text = np.array([[1383.0, 347.6, 508.2, 151.0], [299.2, 366.6, 131.6, 77.62]])
-    # the data the tables read carries the same transcription
-    paper = paper_data()
-    np.testing.assert_array_equal(np.array(paper["lqr"]["K_LQR"]), K_text)
-    assert paper["lqr"]["Q_diag"] == [1e4, 1e6, 1.0, 10.0]
-    A, B = fig4.linearize()
-    K, _, _ = control.lqr(A, B, np.diag([1e4, 1e6, 1, 10]), np.diag([100, 100]))
-    np.testing.assert_allclose(K, K_text, rtol=1e-3)
-    # the lab's own gain (SciPy's Riccati solver, called as python-control calls it)
-    # is python-control's bit for bit
-    np.testing.assert_array_equal(lqr_gain(fig4), K)
-
-
-def test_discrete_gain_equals_python_controls_dlqr(fig4):
-    """clqr's ``(K, P)`` (:func:`controllers.lqr.dare_gain`) equal ``control.dlqr``'s
-    bit for bit, and ``P`` solves the discrete Riccati equation."""
-    Ad, Bd = zoh(*fig4.linearize(), 0.01)
-    Q, R = np.diag([1e4, 1e6, 1, 10]), np.diag([100.0, 100.0])
-    K, P = dare_gain(Ad, Bd, Q, R)
-    K_ref, P_ref, _ = control.dlqr(Ad, Bd, Q, R)
-    np.testing.assert_array_equal(K, K_ref)
-    np.testing.assert_array_equal(P, P_ref)
-    S = Bd.T @ P @ Bd + R
-    residual = Ad.T @ P @ Ad - Ad.T @ P @ Bd @ np.linalg.solve(S, Bd.T @ P @ Ad) + Q - P
-    assert np.abs(residual).max() <= 1e-9 * np.abs(P).max()
 
 
 @pytest.mark.parametrize("name", ["asym", "biped"])

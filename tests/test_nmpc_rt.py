@@ -123,7 +123,7 @@ def ipopt_first_input(model, ctrl):
 def converged(c, x, iterations=40):
     """The controller's SQP iterated to convergence from rest at ``x``."""
     z0 = np.zeros(c.nz)
-    z0[c._x_idx] = x
+    z0[c.qp.x_idx] = x
     z, ok, _, step = c.plan(x, iterations=iterations, z0=z0)
     assert ok
     return z, step
@@ -173,7 +173,7 @@ def test_constraints_hold_at_the_nodes(model, ctrl):
     hold within the QP tolerance."""
     traj_ctrl = controllers.make("nmpc_rt", model, sqp_iterations=3)
     lab.simulate(model, traj_ctrl, lab.Impulse(20.0), t_final=0.2)
-    z = traj_ctrl._z_applied  # the plan behind the last applied input
+    z = traj_ctrl.applied_plan  # the plan behind the last applied input
     X, U = traj_ctrl.states(z), traj_ctrl.torques(z)
     lo, hi = (
         traj_ctrl.foot_m[0] + traj_ctrl.foot_margin_m,
@@ -233,9 +233,9 @@ def test_compiled_clamp_matches_python(model, ctrl):
 def test_compiled_qp_data_shared_only_by_equal_controllers(model, ctrl):
     """The compiled QP data is cached by the constants it bakes in: an equal controller
     reuses it, one with another margin or grid does not."""
-    assert controllers.make("nmpc_rt", model)._qp_data is ctrl._qp_data
+    assert controllers.make("nmpc_rt", model).qp.data is ctrl.qp.data
     for params in ({"foot_margin_m": 2e-3}, {"intervals": 16}, {"terminal_weight": 2.0}):
-        assert controllers.make("nmpc_rt", model, **params)._qp_data is not ctrl._qp_data
+        assert controllers.make("nmpc_rt", model, **params).qp.data is not ctrl.qp.data
 
 
 def test_qp_failure_falls_back(model):
@@ -280,14 +280,14 @@ def test_a_wrong_qp_step_is_not_accepted(model):
     """A back-end that reports success with a step outside its QP's constraints (as
     CasADi's fatrop interface did) is a failed sample: the previous plan applies."""
     c = controllers.make("nmpc_rt", model)
-    real = c._solve_qp
+    real = c.qp.solve
 
     def wrong():
         real()
-        c._dz += 1.0  # one scaled unit off in every variable
+        c.qp.dz += 1.0  # one scaled unit off in every variable
         return True, 1
 
-    c._solve_qp = wrong
+    c.qp.solve = wrong
     cmd = c.control(0.0, after_impulse(model, 10.0))
     assert cmd.info["solver_ok"] == 0.0 and cmd.info["fallback"] == 1.0
     assert np.isfinite(cmd.u).all()
@@ -302,7 +302,7 @@ def test_a_sample_interns_no_new_string(model):
     and a holder)."""
     c = controllers.make("nmpc_rt", model, delay_periods=1)
     c.control(0.0, after_impulse(model, 10.0))
-    stats = c._qpb.stats()
+    stats = c.qp.stats()
     assert "iter_count" in stats and "success" in stats
     for key in stats:
         assert sys.getrefcount(key) >= 4, key
@@ -315,14 +315,14 @@ def test_in_place_qp_steps_equal_plain_calls(model):
     first one)."""
     c = controllers.make("nmpc_rt", model)
     empty = ca.DM()
-    z = c._z.copy()
+    z = c.plan(np.zeros(c.nx), iterations=0)[0]  # the current plan
     for p_Ns in (10.0, 0.0, 20.0, 5.0, 5.0):
         x = after_impulse(model, p_Ns)
-        dz, ok, it = c._sqp_step(z, x)
+        dz, ok, it = c.qp.step(z, x)
         assert ok
-        data = c._qp_data(z, x)
-        ref = c._qp(c._H, *data, *[empty] * (c._qp.n_in() - 7))[0]
-        assert it == c._qp.stats()["iter_count"]
+        data = c.qp.data(z, x)
+        ref = c.qp.solver(c.qp.H, *data, *[empty] * (c.qp.solver.n_in() - 7))[0]
+        assert it == c.qp.solver.stats()["iter_count"]
         np.testing.assert_array_equal(dz, np.asarray(ref).ravel())
         z = z + dz
 
@@ -339,12 +339,12 @@ def test_shift_interpolates_the_plan(model, params):
     n = model.nq
     for dt in (c.period_s, 0.013, 0.4 * t[-1], 2 * t[-1]):
         z = rng.normal(size=c.nz)
-        X, U = c.states(z), z[c._u_idx]
-        out = c._shift(z, dt)
+        X, U = c.states(z), z[c.qp.u_idx]
+        out = c.shift(z, dt)
         X_ref = np.column_stack([np.interp(t + dt, t, X[:, j]) for j in range(c.nx)])
         X_ref[t + dt > t[-1]] = X[-1]
         np.testing.assert_allclose(c.states(out), X_ref, rtol=0, atol=1e-12)
-        U_out = out[c._u_idx]
+        U_out = out[c.qp.u_idx]
         for i in range(c.intervals):
             start = t[i] + dt
             if start < t[-1] - 1e-12:

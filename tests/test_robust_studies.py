@@ -1,4 +1,4 @@
-"""Robustness studies (issue 7) through the runner: imperfections declared in the
+"""Robustness studies through the runner: imperfections declared in the
 study file, the ideal case reproduced exactly, seeds reproducible on any executor."""
 
 import math
@@ -26,8 +26,8 @@ METRICS = ["max_impulse_Ns", "first_failure", "max_cop_m", "max_q1_rad", "effort
 def run(*studies, **kw):
     kw.setdefault("executor", executors.SerialExecutor())
     kw.setdefault("window", 1)
-    tables, _ = R.run_studies(list(studies), **kw)
-    return tables
+    results, _ = R.execute(list(studies), **kw)
+    return {name: res.table for name, res in results.items()}
 
 
 @pytest.fixture(scope="module")

@@ -64,6 +64,12 @@ name = "lqr_sat"
 KEY = ("case_key",)
 
 
+def execute(studies, **kw):
+    """The engine's run (no file written but the store): ``({study: table}, stats)``."""
+    results, stats = runner.execute(studies, **kw)
+    return {name: res.table for name, res in results.items()}, stats
+
+
 def study(tmp_path, text, name="small", **fmt):
     p = tmp_path / f"{name}.toml"
     p.write_text(text.format(name=name, **fmt))
@@ -239,7 +245,7 @@ def test_search_table_carries_the_paper_column(serial_search):
 def test_a_second_run_takes_every_case_from_the_store(serial_search):
     st, table, stats, tmp = serial_search
     assert stats.computed > 0 and stats.from_store == 0
-    again, stats2 = runner.run_studies([st], out=tmp / "out", jobs=1)
+    again, stats2 = execute([st], out=tmp / "out", jobs=1)
     assert stats2.computed == 0 and stats2.from_store == stats.computed
     assert T.table_equal(table, again["small"], ignore=())
     # Each probe is a stored case of the study, readable as a DataFrame.
@@ -270,9 +276,9 @@ class StopAfter(cf.Executor):
 def test_an_interrupted_search_resumes_without_redoing_probes(serial_search, tmp_path):
     st, table, stats, _ = serial_search
     with pytest.raises(Interrupted):
-        runner.run_studies([st], out=tmp_path, executor=StopAfter(9), window=1)
+        execute([st], out=tmp_path, executor=StopAfter(9), window=1)
     assert len(lab.read_cases(tmp_path)) == 9
-    tables, resumed = runner.run_studies([st], out=tmp_path, jobs=1)
+    tables, resumed = execute([st], out=tmp_path, jobs=1)
     assert resumed.from_store == 9 and resumed.computed == stats.computed - 9
     assert T.table_equal(table, tables["small"], ignore=KEY)
 
@@ -307,7 +313,7 @@ def test_dask_local_cluster_gives_the_serial_table(serial_search, tmp_path):
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
     ) as cluster:
-        tables, stats = runner.run_studies([st], out=tmp_path, scheduler=cluster.scheduler_address)
+        tables, stats = execute([st], out=tmp_path, scheduler=cluster.scheduler_address)
     assert "dask" in stats.executor and stats.computed > 0
     assert T.table_equal(table, tables["small"], ignore=KEY)
 
@@ -371,7 +377,7 @@ class FailingExecutor(cf.Executor):
 
 def test_a_failing_case_is_recorded_and_the_study_goes_on(tmp_path):
     st = study(tmp_path, GRID)
-    tables, stats = runner.run_studies(
+    tables, stats = execute(
         [st], out=tmp_path / "out", executor=FailingExecutor(12.0), window=1
     )
     table = tables["small"]
@@ -386,9 +392,10 @@ def test_a_failing_case_is_recorded_and_the_study_goes_on(tmp_path):
 def test_bound_columns_without_lab_bound_are_nan_and_say_so(tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "bound_available", lambda: (False, "lab.analysis.bound missing"))
     st = study(tmp_path, GRID + "[bound]\nenabled = true\n")
-    table = runner.run_study(st, out=tmp_path / "out", jobs=1)
+    res = runner.execute_one(st, out=tmp_path / "out", jobs=1)
+    table = res.table
     assert table["bound_Ns"].isna().all() and table["fraction_of_bound"].isna().all()
-    assert any("lab.analysis.bound missing" in n for n in table.attrs["notes"])
+    assert any("lab.analysis.bound missing" in n for n in res.notes)
 
 
 def test_bound_columns_come_from_recoverability_bound(tmp_path, monkeypatch):
@@ -403,7 +410,7 @@ def test_bound_columns_come_from_recoverability_bound(tmp_path, monkeypatch):
     monkeypatch.setattr(lab.analysis.bound, "recoverability_bound", fake_bound)
     monkeypatch.setattr(runner, "bound_available", lambda: (True, ""))
     st = study(tmp_path, GRID + "[bound]\nenabled = true\n")
-    table = runner.run_study(st, out=tmp_path / "out", jobs=1)
+    table = runner.execute_one(st, out=tmp_path / "out", jobs=1).table
     assert seen == {"point": (-1, 0.5), "foot": (-0.1, 0.1), "nq": 2}
     assert (table["bound_Ns"] == 25.0).all()
     np.testing.assert_array_equal(table["fraction_of_bound"], table["impulse_Ns"] / 25.0)
@@ -419,7 +426,7 @@ def test_sampled_controller_in_a_study(tmp_path):
             "controller": [{"name": "clqr"}],
         }
     )
-    table = runner.run_study(st, jobs=1, out=tmp_path)
+    table = runner.execute_one(st, jobs=1, out=tmp_path).table
     row = table.iloc[0]
     assert row["error"] == "" and bool(row["survived"])
     assert row["solve_us_p50"] > 0 and row["solve_us_max"] >= row["solve_us_p95"]
@@ -435,7 +442,7 @@ def test_paper_ordering_with_clqr(serial_search):
     _, _, _, tmp = serial_search
     text = SEARCH + '[[controller]]\nname = "clqr"\nparams = {{ horizon_s = 1.0 }}\n'
     st = study(tmp, text, name="small-clqr")
-    tables, stats = runner.run_studies([st], out=tmp / "out", jobs=2)
+    tables, stats = execute([st], out=tmp / "out", jobs=2)
     v = dict(zip(tables["small-clqr"]["controller"], tables["small-clqr"]["max_impulse_Ns"]))
     assert v["lqr"] < v["lqr_sat"] < v["clqr"] < v["copr"]
     assert stats.from_store >= 3 * 7  # the other three searches' probes at least
@@ -470,3 +477,31 @@ def test_the_code_fingerprint_skips_the_reports_and_the_cli(tmp_path, monkeypatc
         finally:
             probe.unlink()
         assert (after == before) == (part in ("reports", "cli")), part
+
+
+def test_every_kind_of_study_runs_in_one_session(tmp_path, monkeypatch):
+    """A TOML grid and a Python study in one execute: one session, one store, a run
+    recorded for each; each result states its kind, and the grid's table is the one it
+    has alone."""
+    from lab.engine import atlas as A
+    from lab.engine import python_study as P
+
+    (tmp_path / "fake_kind_study.py").write_text(
+        "COLUMNS = ('a', 'b')\nMODEL = 'double_pendulum'\nFOOT_M = (-0.1, 0.1)\n\n\n"
+        "def run(name, **variant):\n"
+        "    return {'summary': {'b': 2.0, 'a': 1.0, 'c': name}, 'trajectory': None}\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    py = P.PythonStudy("fake-py", "a fake", "fake_kind_study", S.ModelSpec("double_pendulum"))
+    st = study(tmp_path, GRID)
+    results, stats = runner.execute([st, py], out=tmp_path / "out", jobs=1)
+    assert set(runner.PLANNERS) == {S.Study, P.PythonStudy, A.AtlasSpec}
+    assert (results["small"].kind, results["fake-py"].kind) == ("grid", "python")
+    assert stats.computed == 2 * 3 + 1
+    row = results["fake-py"].table.iloc[0]
+    assert list(results["fake-py"].table.columns) == ["study", "a", "b", "c"]
+    assert (row["a"], row["b"], row["c"]) == (1.0, 2.0, "fake-py")
+    alone = runner.execute_one(st, out=tmp_path / "out", jobs=1).table
+    assert T.table_equal(alone, results["small"].table, ignore=())
+    assert len(store.read_cases(tmp_path / "out", study="fake-py")) == 1
+    assert len(store.read_cases(tmp_path / "out", study="small")) == 2 * 3

@@ -2,7 +2,6 @@
 the controller, checked against analysis."""
 
 import math
-import os
 
 import casadi as ca
 import numpy as np
@@ -294,24 +293,3 @@ def test_the_numeric_ankle_clamp_is_the_symbolic_one_bit_for_bit(dip):
         np.testing.assert_array_equal(sat.clamp_numeric(x, tau), ref)
         clamped += ref[0] != tau[0]
     assert 50 < clamped < 450  # both branches seen
-
-
-def test_compile_function_caches_one_library_and_refuses_a_compiled_piece(tmp_path):
-    """The same function compiled twice in a process is one library in the JIT folder
-    (the second loads it); a Function calling a compiled piece cannot be compiled
-    itself, and says so instead of crashing the process at its first call."""
-    from lab.sim import rollout
-
-    if not rollout.jit_enabled():
-        pytest.skip("no C compiler: nothing is compiled")
-    x = ca.SX.sym("x", 2)
-    before = set(os.listdir(rollout._JIT_DIR))
-    f1 = rollout.compile_function("cache_probe", [x], [ca.sin(x) * x[0]], ["x"], ["y"])
-    f2 = rollout.compile_function("cache_probe", [x], [ca.sin(x) * x[0]], ["x"], ["y"])
-    new = [n for n in set(os.listdir(rollout._JIT_DIR)) - before if n.startswith("cache_probe")]
-    assert len(new) == 1 and new[0].endswith(".so"), new
-    np.testing.assert_array_equal(np.array(f1([0.3, 0.7])), np.array(f2([0.3, 0.7])))
-    np.testing.assert_array_equal(np.array(f1([0.3, 0.7])).ravel(), np.sin([0.3, 0.7]) * 0.3)
-    X = ca.MX.sym("X", 2)
-    with pytest.raises(RuntimeError, match="cannot be compiled itself"):
-        rollout.compile_function("composite_probe", [X], [2 * f1(X)], ["x"], ["y"])

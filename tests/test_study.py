@@ -43,7 +43,7 @@ def test_every_shipped_study_loads_and_is_json(name):
     json.dumps(st.as_dict())  # the manifest stores it
 
 
-def test_the_five_studies_of_the_issue_are_shipped():
+def test_the_paper_studies_the_sweep_and_the_readings_are_shipped():
     assert {"paper-fig5", "paper-fig6", "paper-fig9", "impulse-sweep", "readings"} <= set(
         S.available()
     )
@@ -54,7 +54,7 @@ def test_paper_fig6_is_the_papers_comparison():
     assert st.kind == "search"
     names = [c.name for c in st.controllers]
     assert names[:4] == ["lqr", "lqr_sat", "clqr", "copr"]  # Fig. 6's four, in its order
-    assert names[4:] == ["copr_hip"]  # issue 6's variant beyond the paper
+    assert names[4:] == ["copr_hip"]  # the hip variant, beyond the paper
     assert all(c.paper is None for c in st.controllers[4:])  # no paper number to show
     assert st.search.resolution_Ns == 0.1
     assert dict(st.failure)["foot_m"] == (-0.1, 0.1)
@@ -341,3 +341,171 @@ def test_a_grid_too_long_is_refused_not_expanded(tmp_path):
     text = MINIMAL.replace("[5.0]", "{ start = 0.0, stop = 1e6, step = 1e-3 }")
     with pytest.raises(ValueError, match=r"s\.toml.*impulse_Ns.*at most"):
         load_text(tmp_path, text)
+
+
+# --- one load: the schema's and the controllers' mistakes together --------------------
+
+
+def test_a_schema_mistake_and_a_controller_mistake_are_named_in_one_run(tmp_path):
+    # A negative step, a misspelt disturbance kind and a gain given as a string: three
+    # mistakes of two kinds (the schema's, a controller's), one ValueError naming each
+    # with its file, key and value.
+    text = """
+[simulation]
+dt_s = -1e-4
+[disturbance]
+kind = "impluse"
+impulse_Ns = [5.0]
+[[controller]]
+name = "copr"
+params = { k_CoP = "high" }
+"""
+    with pytest.raises(ValueError) as err:
+        S.load(write(tmp_path, text), runnable=True)
+    lines = str(err.value).splitlines()
+    assert "3 mistakes" in lines[0] and len(lines) == 4
+    for key, value in (("dt_s", "-0.0001"), ("kind", "'impluse'"), ("k_CoP", "'high'")):
+        (line,) = [line for line in lines[1:] if key in line]
+        assert "s.toml" in line and value in line and "allowed" in line
+
+
+def test_controller_names_are_checked_even_when_the_model_is_wrong(tmp_path):
+    text = "[model]\nparams = { m1 = -35.0 }\n" + MINIMAL + "params = { gain = 1.0 }\n"
+    with pytest.raises(ValueError) as err:
+        S.load(write(tmp_path, text), runnable=True)
+    assert "mass_kg" in str(err.value) and "params.gain" in str(err.value)
+
+
+def test_a_study_loaded_runnable_does_not_build_its_controllers_again(tmp_path, monkeypatch):
+    built = []
+    make = controllers.make
+
+    def counting(name, model, **params):
+        built.append(name)
+        return make(name, model, **params)
+
+    monkeypatch.setattr(controllers, "make", counting)
+    text = MINIMAL + "[[controller]]\nname = 'copr'\n"
+    st = S.load(write(tmp_path, text), runnable=True)
+    assert built == ["lqr", "copr"]  # once each, by the load
+    kinds = S.check_runnable(st)
+    assert built == ["lqr", "copr"]  # not again
+    assert kinds == {("lqr", "default"): "continuous", ("copr", "default"): "continuous"}
+
+
+# --- the engine, the criterion and the contact ----------------------------------------
+
+
+def test_the_engine_and_the_criterion_default_to_the_lab_and_the_rule(tmp_path):
+    st = load_text(tmp_path, MINIMAL)
+    assert st.simulation.engine == "lab" and st.simulation.criterion == "rule"
+    assert st.contact is None  # the lab's engine has no foot body
+    assert st.as_dict()["simulation"]["engine"] == "lab"
+
+
+MUJOCO = "[simulation]\nengine = 'mujoco'\n"
+
+
+@pytest.mark.parametrize(
+    "text, key, value",
+    [
+        ("[simulation]\nengine = 'bullet'\n", "engine", "'bullet'"),
+        ("[simulation]\ncriterion = 'physics'\n", "criterion", "'physics'"),
+        ("[simulation]\ncriterion = 'feel'\nengine = 'mujoco'\n", "criterion", "'feel'"),
+        (MUJOCO + "[contact]\nfoot_mass_kg = -1.0\n", "foot_mass_kg", "-1.0"),
+        (MUJOCO + "[contact]\nfriction = 'grippy'\n", "friction", "grippy"),
+        (MUJOCO + "[contact]\nfoot_mass = 1.0\n", "foot_mass", "unknown"),
+        # 0.1 ms steps: a contact time constant of 0.15 ms is below two of them
+        (MUJOCO + "[contact]\ntimeconst_s = 1.5e-4\n", "timeconst_s", "0.00015"),
+        ("[contact]\nfriction = 0.5\n", "[contact]", "engine = 'lab'"),
+    ],
+)
+def test_engine_criterion_and_contact_mistakes_name_the_key(tmp_path, text, key, value):
+    with pytest.raises(ValueError) as err:
+        load_text(tmp_path, text + MINIMAL)
+    assert key in str(err.value) and value in str(err.value) and "s.toml" in str(err.value)
+
+
+def test_every_bad_contact_field_is_named_at_once(tmp_path):
+    text = MUJOCO + "[contact]\nfoot_mass_kg = -1.0\nfriction = 0.0\n"
+    with pytest.raises(ValueError) as err:
+        load_text(tmp_path, text + MINIMAL)
+    assert "2 mistakes" in str(err.value)
+    assert "foot_mass_kg" in str(err.value) and "friction" in str(err.value)
+
+
+def test_the_mujoco_engine_gets_a_contact_with_every_default_written_out(tmp_path):
+    from lab.core.contact import Contact
+
+    st = load_text(tmp_path, MUJOCO + MINIMAL)
+    assert S.params_dict(st.contact) == Contact().as_dict()
+    st = load_text(
+        tmp_path,
+        "[simulation]\nengine = 'mujoco'\ncriterion = 'physics'\n[contact]\nfriction = 1\n"
+        + MINIMAL,
+    )
+    assert st.simulation.criterion == "physics"
+    contact = S.params_dict(st.contact)
+    assert contact["friction"] == 1.0 and isinstance(contact["friction"], float)
+    assert contact == {**Contact().as_dict(), "friction": 1.0}
+    assert st.as_dict()["contact"] == contact
+
+
+# --- delay_periods from the declared latency -----------------------------------------
+
+NMPC_RT = """
+[disturbance]
+impulse_Ns = [5.0]
+[[controller]]
+name = "nmpc_rt"
+"""
+
+
+@pytest.mark.parametrize(
+    "timing, params, expected",
+    [
+        ("", "", 0),  # no latency declared: the controller's default, no compensation
+        ("[timing]\nlatency = 'ideal'\n", "", 0),
+        ("[timing]\nlatency = 'one_period'\n", "", 1),
+        # nmpc_rt's period is 5 ms: 12 ms is 2.4 periods, 13 ms 2.6, 12.5 ms 2.5 (up)
+        ("[timing]\nlatency = 0.012\n", "", 2),
+        ("[timing]\nlatency = 0.013\n", "", 3),
+        ("[timing]\nlatency = 0.0125\n", "", 3),
+        ("[timing]\nlatency = 0.012\n", "params = { period_s = 0.004 }\n", 3),
+        ("[timing]\nlatency = 'one_period'\n", "params = { delay_periods = 0 }\n", 0),  # the user's
+    ],
+)
+def test_a_declared_latency_sets_delay_periods_unless_the_user_does(
+    tmp_path, timing, params, expected
+):
+    st = load_text(tmp_path, timing + NMPC_RT + params)
+    assert S.resolved_controller_params(st, st.controllers[0])["delay_periods"] == expected
+
+
+def test_realtime_fig6_sets_the_delay_its_latency_would_give():
+    # realtime-fig6 writes delay_periods = 1 for nmpc_rt; its one-period latency gives
+    # the same by default, so its table does not depend on which of the two sets it.
+    st = S.load("realtime-fig6")
+    (c,) = [c for c in st.controllers if c.name == "nmpc_rt"]
+    assert dict(c.params)["delay_periods"] == 1
+    params = tuple(p for p in c.params if p[0] != "delay_periods")
+    bare = S.ControllerSpec(c.name, c.variant, params)
+    assert S.latency_delay_periods(st, bare) == 1
+    assert all(
+        S.latency_delay_periods(st, other) is None for other in st.controllers if other is not c
+    )
+
+
+def test_a_mistake_in_an_imperfection_does_not_hide_the_next(tmp_path):
+    text = MINIMAL + (
+        "[[imperfection]]\nname = 'late'\nsensing = { delay_s = -1.0 }\n"
+        "[[imperfection]]\nseeds = [1]\n"
+        "[[imperfection]]\nname = 'heavy'\nplant = { mas = 0.1 }\n"
+    )
+    with pytest.raises(ValueError) as err:
+        load_text(tmp_path, text)
+    lines = str(err.value).splitlines()
+    assert "3 mistakes" in lines[0]
+    for key in ("delay_s", "#2 name", "mas"):
+        (line,) = [line for line in lines[1:] if key in line]
+        assert "s.toml" in line

@@ -291,16 +291,18 @@ def test_upright_rest_is_refused_naming_default_trial(robot):
     ctrl.check_start(x0)
 
 
-def test_default_trial_is_declared_by_the_protocol(robot):
-    """The controller protocol gives every controller that subclasses it a
-    default_trial (None: the lab's defaults suit it); tracking overrides it."""
-    from controllers.base import Controller
-
-    assert Controller.default_trial(object()) is None
-    ctrl = controllers.make("tracking", robot)
-    assert isinstance(ctrl, Controller)
-    assert type(ctrl).default_trial is not Controller.default_trial
-    assert set(ctrl.default_trial()) == {"x0", "criteria"}
+def test_default_trial_is_declared_by_the_protocol(robot, x0):
+    """The controller protocol's default_trial is None (the lab's defaults suit a
+    controller that does not say otherwise: lqr on the same robot); tracking's starts
+    from the bent knee and watches the CoP past the real foot, with the rest check
+    relaxed to the fall bound, as the study's own criteria do."""
+    assert controllers.make("lqr", robot).default_trial() is None
+    trial = controllers.make("tracking", robot).default_trial()
+    np.testing.assert_array_equal(trial["x0"], x0)
+    assert trial["criteria"] == mt.criteria()
+    base = lab.FailureCriteria()
+    assert trial["criteria"].foot_m[1] > base.foot_m[1]  # wider than the foot
+    assert trial["criteria"].rest_angle_rad == base.max_joint_rad
 
 
 def test_paper_fig15_through_the_engine_is_the_direct_run_bit_for_bit(fig15, tmp_path):
@@ -345,5 +347,5 @@ def test_a_python_study_that_fails_is_an_error_row_not_a_traceback(tmp_path):
 def test_an_unknown_study_name_lists_the_python_studies_too():
     from lab.engine import python_study as P
 
-    with pytest.raises(ValueError, match=r"Python studies: paper-fig13-14, paper-fig15"):
+    with pytest.raises(ValueError, match=r"Python studies: (.*, )?paper-fig13-14, paper-fig15"):
         P.load_any("paper-fig99")

@@ -13,8 +13,9 @@ state on a ray"::
                 the stated hip-torque limit)
 
 The bound is the special case ``d = [0; M^-1 J_p^T (1, 0)]`` (:func:`impulse_direction`),
-where ``s`` is the impulse in N s.  Both programs are built and solved by one function
-(``lab.analysis.bound._solve``), so grid, dense check and refinement rounds are shared.
+where ``s`` is the impulse in N s.  Both are the recovery program of
+:mod:`lab.analysis.recovery` (one grid, dense check and refinement) and give one result
+type (:class:`lab.analysis.motion.RecoveryResult`).
 
 The largest ``s`` is the distance, along the ray, to the boundary of the set of states
 from which some admissible torque history returns to upright rest within the horizon
@@ -29,86 +30,34 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
-from lab.analysis.bound import (
+from lab.analysis.guess import initial_guess, moved_onto_ray
+from lab.analysis.motion import OptimalMotion, RecoveryResult
+from lab.analysis.recovery import (
     CHECK_PER_INTERVAL,
     CHECK_TOL,
     DEFAULT_DEGREE,
     DEFAULT_HORIZON_S,
     DEFAULT_INTERVALS,
     REFINE_ROUNDS,
-    OptimalMotion,
-    _setup,
-    _solve,
+    RecoveryProgram,
+    program_keywords,
+    recovery_program,
+    solve_recovery,
 )
 from lab.core.failure import FailureCriteria
 from lab.core.params import HIP_TORQUE_LIMIT_NM
-from lab.trajopt.transcription import (
-    Discretization,
-    hermite_from_samples,
-    impulse_velocity,
-    pack,
-    unpack,
-)
+from lab.trajopt.transcription import impulse_velocity
 
 
 @dataclass(frozen=True, eq=False)
-class KernelResult(OptimalMotion):
+class KernelResult(RecoveryResult):
     """What :func:`kernel_ray` found: ``scale`` is the largest ``s`` found with
-    ``x(0) = s direction`` recoverable; the optimal motion as in
-    :class:`lab.analysis.bound.BoundResult` (dense samples ``t, q, v, tau, cop,
-    f_normal, f_tangent``, :meth:`state_at`, :meth:`to_frame`)."""
-
-    scale: float
-    success: bool
-    status: str
-    iterations: int
-    wall_time_s: float
-    discretization: Discretization
-    direction: np.ndarray
-    t: np.ndarray
-    q: np.ndarray
-    v: np.ndarray
-    tau: np.ndarray
-    cop: np.ndarray
-    f_normal: np.ndarray
-    f_tangent: np.ndarray
-    friction_needed: float
-    min_normal_N: float
-    max_cop_violation_m: float
-    max_torque_ratio: float
-    max_scaled_violation: float
-    options: dict[str, Any]
-    knots: dict[str, np.ndarray] = field(repr=False)
-    model: Any = field(repr=False)
-    restart: dict | None = field(default=None, repr=False)
-
-    @property
-    def x0(self) -> np.ndarray:
-        """The start state ``[q; v]`` on the kernel's boundary, ``scale * direction``."""
-        return self.scale * self.direction
-
-    def summary(self) -> str:
-        o = self.options
-        mu = "none" if o["friction"] is None else f"{o['friction']:g}"
-        return "\n".join(
-            [
-                f"model {o['model']}, direction {np.array2string(self.direction, precision=4)}"
-                f", foot {o['foot_m']} m, friction {mu}, hip locked {o['hip_locked']}, "
-                f"torque limits {o['torque_limit_Nm']} N m",
-                f"discretization: {self.discretization.describe()}",
-                f"solver: IPOPT {self.status} after {self.iterations} iterations, "
-                f"{self.wall_time_s:.2f} s wall",
-                f"dense check: largest scaled excess {self.max_scaled_violation:.1e}, "
-                f"friction needed {self.friction_needed:.3f}, min F_normal "
-                f"{self.min_normal_N:.1f} N, max |tau|/limit {self.max_torque_ratio:.3f}",
-                f"start state x0 = {np.array2string(self.x0, precision=4)}",
-            ]
-        )
+    ``x(0) = s direction`` recoverable, ``x0`` that start; the optimal motion and the
+    dense check as in :class:`lab.analysis.motion.RecoveryResult`."""
 
 
 SLICES = ("push", "lean")
@@ -203,10 +152,11 @@ def kernel_ray(
 
     A result of this function on the same program (model, grid, constraints) whose
     direction is near (within ``NEAR_RAD`` = 30 degrees) is a neighbour: IPOPT starts
-    from its solution (the start moved onto this ray, :func:`_moved`), its dense-check
-    points and its multipliers, with ``WARM_IPOPT_OPTIONS`` (``ipopt_options`` win);
-    should that solve fail (or pass ``ipopt.max_iter`` = 100), the ray is solved again
-    from rest, as with ``warm_start = None``.  ``options["start"]`` says which start gave
+    from its solution (the start moved onto this ray,
+    :func:`lab.analysis.guess.moved_onto_ray`), its dense-check points and its
+    multipliers, with ``WARM_IPOPT_OPTIONS`` (``ipopt_options`` win); should that solve
+    fail (or pass its ``ipopt.max_iter``), the ray is solved again from rest, as with
+    ``warm_start = None``.  ``options["start"]`` says which start gave
     the result.
     """
     t0 = time.perf_counter()
@@ -217,23 +167,8 @@ def kernel_ray(
             f"direction = {direction!r} is not allowed: it must be a finite, nonzero vector "
             f"[q; v] of length {2 * n} for model {model.name!r}"
         )
-    setup = _setup(
-        model,
-        foot,
-        friction=friction,
-        joint_range_rad=joint_range_rad,
-        torque_limit_Nm=torque_limit_Nm,
-        hip_locked=hip_locked,
-        min_normal_N=min_normal_N,
-        torso_above_horizontal=torso_above_horizontal,
-        horizon_s=horizon_s,
-        intervals=intervals,
-        degree=degree,
-        points_per_interval=points_per_interval,
-        check_tol=check_tol,
-        criteria=criteria,
-    )
-    free = setup["free"]
+    program = recovery_program(model, **program_keywords(locals()))
+    free = program.free
     locked = [i for i in range(n) if i not in free]
     if locked and (np.any(dvec[locked]) or np.any(dvec[[n + i for i in locked]])):
         raise ValueError(
@@ -245,20 +180,20 @@ def kernel_ray(
         warm_start_scale = _default_scale(dvec, n)
     elif not (math.isfinite(warm_start_scale) and warm_start_scale > 0):
         raise ValueError(f"warm_start_scale = {warm_start_scale!r} is not allowed: it must be > 0")
-    args = (model, setup, q_unit if np.any(q_unit) else None, v_unit)
+    args = (model, program, q_unit if np.any(q_unit) else None, v_unit)
     rest = (check_per_interval, check_tol, refine_rounds)
-    restart = _same_program(warm_start, setup, dvec)
+    restart = _same_program(warm_start, program, dvec)
     solved, warm_iterations, start = None, 0, "neighbour's multipliers"
     if restart is not None:
-        w0 = _moved(restart["w"], warm_start, dvec, setup["d"], free, n)
+        w0 = moved_onto_ray(restart["w"], warm_start, dvec, program.d, free)
         warm_opts = {**WARM_IPOPT_OPTIONS, **(ipopt_options or {})}
-        solved = _solve(*args, w0, warm_opts, *rest, restart)
+        solved = solve_recovery(*args, w0, warm_opts, *rest, restart)
         if not solved["success"]:  # e.g. lean 140 deg hip locked: restoration failed
             warm_iterations, solved = solved["iterations"], None
             warm_start = None  # from rest: push 120 deg from 110's motion took 179, cold 163
     if solved is None:  # the general start (and the fallback of a failed warm start)
-        w0 = _guess(model, setup["d"], free, warm_start, warm_start_scale, q_unit, v_unit)
-        solved = _solve(*args, w0, ipopt_options, *rest)
+        w0 = initial_guess(model, program.d, free, warm_start, warm_start_scale, q_unit, v_unit)
+        solved = solve_recovery(*args, w0, ipopt_options, *rest)
         solved["iterations"] += warm_iterations
         start = "rest" if warm_start is None else "motion"
         if warm_iterations:
@@ -277,49 +212,12 @@ def _default_scale(dvec, n) -> float:
     return 1.0 / max(np.abs(dvec[:n]).max() / 0.1, np.abs(dvec[n:]).max() / 0.3)
 
 
-def _guess(model, d, free, warm_start, scale, q_unit, v_unit):
-    nf = len(free)
-    if isinstance(warm_start, OptimalMotion):
-        t = np.linspace(0.0, d.horizon_s, 20 * d.intervals + 1)
-        t_old = np.clip(t, 0.0, warm_start.discretization.horizon_s)
-        st = warm_start.state_at(t_old)
-        Q, V, C = hermite_from_samples(t, st["q"], st["v"], d, free)
-        s = getattr(warm_start, "scale", None)
-        s = warm_start.impulse_Ns if s is None else s
-        Q[:, 0], V[:, 0] = q_unit * s, v_unit * s  # its first knot, moved onto this ray
-        return pack(s, Q, V, C)
-    if warm_start is None:
-        Q = np.zeros((nf, d.intervals + 1))
-        V = np.zeros_like(Q)
-        Q[:, 0], V[:, 0] = q_unit * scale, v_unit * scale
-        return pack(scale, Q, V, np.zeros((d.intervals, d.degree - 1, nf)))
-    import controllers  # only this warm start needs the controllers
-    from lab.sim.simulate import simulate
-
-    x0 = np.zeros(2 * model.nq)
-    x0[free] = q_unit * scale
-    x0[[model.nq + i for i in free]] = v_unit * scale
-    t_final = math.ceil(d.horizon_s / 1e-3) * 1e-3
-    ctrl = controllers.make(str(warm_start), model)
-    tr = simulate(model, ctrl, None, t_final=t_final, x0=x0)
-    q, v = np.nan_to_num(tr.q), np.nan_to_num(tr.v)  # a fallen trial's record may be NaN
-    Q, V, C = hermite_from_samples(tr.t, q, v, d, free)
-    Q[:, 0], V[:, 0] = q_unit * scale, v_unit * scale
-    return pack(scale, Q, V, C)
-
-
-_SPREAD = 0.1  # the moved start's share falls to zero over this fraction of the horizon
-
-# IPOPT from a neighbour's solution and multipliers (lab.analysis.bound._Problem.solve
+# IPOPT from a neighbour's solution and multipliers (lab.analysis.recovery.RecoveryNLP.solve
 # sets warm_start_init_point and pushes of 1e-9): the barrier starts where the
-# neighbour's ended, at IPOPT's tolerance, instead of the bound's refinement 1e-6, which
-# re-walks most of the central path (92 iterations against 15 on the push slice's
-# ray 1 from ray 0, 120 intervals; docs/atlas.md, Speed).
-# A neighbour far from this ray's optimum (push 100 -> 110 deg: s from 3.1 to 7.4) took
-# 376 iterations warm, 24 cold: past 40 iterations the warm start is given up (the warm
-# rays of the push slice that succeed take 15-39, two 51 and 59; a cold ray 60-130).
-# (IPOPT's adaptive barrier rule, the program's default: push 90 deg from 80 took 38
-# iterations against 61 monotone, 100 from 90 92 against 103.)
+# neighbour's ended, at IPOPT's tolerance, instead of the refinement's 1e-6, which
+# re-walks most of the central path; a neighbour far from this ray's optimum can take
+# many times a cold solve's iterations, so past max_iter the warm start is given up
+# (docs/atlas.md, Speed).
 WARM_IPOPT_OPTIONS = {"ipopt.mu_init": 1e-8, "ipopt.max_iter": 40}
 _PROGRAM_KEYS = (
     "foot_m",
@@ -332,44 +230,19 @@ _PROGRAM_KEYS = (
 )
 
 
-def _same_program(warm_start, setup, dvec) -> dict | None:
+def _same_program(warm_start, program: RecoveryProgram, dvec) -> dict | None:
     """The neighbour's ``restart`` (solution, added points, multipliers) if it solved
     this very program (model, grid, constraints) but for the direction; else None."""
-    if not isinstance(warm_start, KernelResult) or warm_start.restart is None:
+    if not isinstance(warm_start, RecoveryResult) or warm_start.restart is None:
         return None
     if warm_start.restart["lam"] is None or not warm_start.success:
         return None
-    if warm_start.discretization != setup["d"] or not _near(warm_start.direction, dvec):
+    if warm_start.discretization != program.d or not _near(warm_start.direction, dvec):
         return None
-    o = warm_start.options
-    mine = {
-        "foot_m": setup["foot"],
-        "friction": setup["friction"],
-        "joint_range_rad": setup["ranges"],
-        "torque_limit_Nm": setup["limits"],
-        "hip_locked": setup["hip_locked"],
-        "min_normal_N": setup["min_normal"],
-        "torso_above_horizontal": setup["torso"],
-    }
+    o, mine = warm_start.options, program.described()
     if any(repr(o[k]) != repr(mine[k]) for k in _PROGRAM_KEYS):
         return None
     return warm_start.restart
-
-
-def _moved(w, warm_start, dvec, d, free, n) -> np.ndarray:
-    """The neighbour's decision vector with its start moved onto this ray at the
-    neighbour's scale: the first knot exactly, the next knots by a share of the move that
-    falls linearly to zero over the first tenth of the horizon (so the moved start does
-    not leave one interval's continuity to absorb it)."""
-    nf, N = len(free), d.intervals
-    s = float(w[0])
-    k = unpack(w, nf, N, d.degree)
-    dq = s * (dvec[:n][free] - warm_start.direction[:n][free])
-    dv = s * (dvec[n:][free] - warm_start.direction[n:][free])
-    share = np.clip(1.0 - d.knots_s / (_SPREAD * d.horizon_s), 0.0, 1.0)
-    Q = k["Q"] + np.outer(dq, share)
-    V = k["V"] + np.outer(dv, share)
-    return pack(s, Q, V, k["C"])
 
 
 def kernel_rays(model, directions, **kw) -> list[KernelResult]:
@@ -401,9 +274,8 @@ STEEP_RATIO = 1.5
 def _steep(solved: list[KernelResult]) -> bool:
     """Did ``s`` change by more than ``STEEP_RATIO`` (either way) between the last two
     rays solved?  Then the kernel's boundary turns fast here and the next ray starts
-    cold: on the push slice's long direction (s = 0.87, 1.35, 3.15, 7.44, 1.82 at 80 to
-    120 deg) a neighbour's solution is far from the ray's optimum, and the warm start
-    failed after its 40 iterations on three of those rays (docs/atlas.md, Speed)."""
+    cold: on the push slice's long direction a neighbour's solution is far from the
+    ray's optimum, and the warm start failed there (docs/atlas.md, Speed)."""
     if len(solved) < 2:
         return False
     a, b = solved[-2].scale, solved[-1].scale

@@ -1,4 +1,4 @@
-"""Robustness results (issue 7): the analytic ankle-strategy push limit, push maps,
+"""Robustness results: the analytic ankle-strategy push limit, push maps,
 and the ranking of controllers under each imperfection beside the ideal case.
 
 The studies themselves are ordinary TOML studies (``studies/robust-*.toml``) run by

@@ -22,15 +22,16 @@ from lab.cli import bench, studies
 
 CORE_COMMANDS = (studies, bench)  # balance-lab run, list, max-impulse; balance-lab bench
 
-# Modules that add their own subcommands through ``add_cli(subparsers)``.  A module
-# that does not exist (yet) is skipped; one that fails to import is skipped with a
-# warning, so that it cannot take the other subcommands down with it.
+# Modules that add their own subcommands through ``add_cli(subparsers)``.  One that
+# fails to import (a missing optional dependency, a bug) is skipped with a warning, so
+# that it cannot take the other subcommands down with it.
 CLI_MODULES: tuple[str, ...] = (
     "lab.cli.bound",  # balance-lab bound
     "lab.cli.kernel",  # balance-lab kernel
     "lab.cli.human",  # balance-lab compare-human
     "lab.cli.animate",  # balance-lab animate
     "lab.cli.results",  # balance-lab compare-results
+    "lab.cli.mjcf",  # balance-lab mjcf
 )
 
 
@@ -40,11 +41,6 @@ def add_extension_commands(sub, modules=CLI_MODULES) -> list[str]:
     for name in modules:
         try:
             mod = importlib.import_module(name)
-        except ModuleNotFoundError as err:
-            if err.name == name:
-                continue  # not written yet
-            print(f"balance-lab: warning: {name} skipped: {err}", file=sys.stderr)
-            continue
         except Exception as err:  # noqa: BLE001 - another module's bug must not stop the CLI
             print(
                 f"balance-lab: warning: {name} skipped: {type(err).__name__}: {err}",

@@ -51,7 +51,7 @@ def animate(
         S.check_runnable(study)
         if not study.output.trajectories:  # keep them for this run (other case keys)
             study = replace(study, output=replace(study.output, trajectories=True))
-    tables, _ = runner.run_studies([study], out=results, jobs=jobs, progress=progress)
+    tables, _ = runner.execute([study], out=results, jobs=jobs, progress=progress)
     with Store(results) as store:
         return render(target, study, tables[study.name], store, out_dir, fps, speed, t_end)
 

@@ -12,6 +12,7 @@ import time
 import numpy as np
 
 from lab.core.disturbances import Impulse
+from lab.core.jit import jit_enabled
 from lab.core.models import double_pendulum
 from lab.sim import rollout
 from lab.sim.simulate import simulate
@@ -78,6 +79,56 @@ def bench_simulator(repeats: int = 7, t_final: float = 5.0, dt: float = 1e-4) ->
                 timed(
                     lambda c=ctrl: python_loop(model, c, 10.0, t_final, dt), max(2, repeats // 3)
                 ),
+            )
+        )
+    return lines
+
+
+def bench_mujoco(repeats: int = 7, t_final: float = 5.0, dts=(2e-4, 1e-4)) -> list[str]:
+    """A 5 s trial of the double pendulum (lqr, a 10 N s pulse of 5 ms) in MuJoCo on
+    the box foot beside the same trial in the lab engine, at each step of ``dts``."""
+    import controllers
+    from lab.core.contact import Contact
+    from lab.core.failure import FailureCriteria
+    from lab.sim.engines import mujoco
+    from lab.sim.imperfections import Actuation, Sensing
+    from lab.sim.trial import Trial
+
+    model = double_pendulum()
+    ctrl = controllers.make("lqr", model)
+    pulse = Impulse(10.0, pulse_s=0.005)
+    lines = [f"MuJoCo beside the lab engine, double pendulum, lqr, {t_final} s"]
+    for dt in dts:
+        n = int(round(t_final / dt))
+        trial = Trial(
+            model=model,
+            controller=ctrl,
+            disturbances=(pulse,),
+            t_final=t_final,
+            dt=dt,
+            n_steps=n,
+            x0=np.zeros(model.nx),
+            criteria=FailureCriteria(),
+            record_dt=1e-3,
+            sensing=Sensing(),
+            actuation=Actuation(),
+            latency="ideal",
+            stop_on_failure=False,
+            engine="mujoco",
+            contact=Contact(),
+        )
+        mujoco.run(trial)  # compile once
+        simulate(model, ctrl, pulse, t_final=t_final, dt=dt)
+        lines.append(
+            summary(
+                f"lqr, dt = {dt:g} s: mujoco (box foot)",
+                timed(lambda t=trial: mujoco.run(t), repeats),
+            )
+        )
+        lines.append(
+            summary(
+                f"lqr, dt = {dt:g} s: lab (compiled RK4)",
+                timed(lambda d=dt: simulate(model, ctrl, pulse, t_final=t_final, dt=d), repeats),
             )
         )
     return lines
@@ -196,9 +247,11 @@ def bench_realtime(impulse_Ns: float = 17.0, rows=None) -> list[str]:
 
 
 def main(repeats: int = 7) -> None:
-    jit = "on" if rollout.jit_enabled() else "off"
+    jit = "on" if jit_enabled() else "off"
     print(f"JIT: {jit} (BALANCE_LAB_JIT=0 to compare with CasADi's virtual machine)")
     for line in bench_simulator(repeats):
+        print(line)
+    for line in bench_mujoco(repeats):
         print(line)
     for line in bench_controllers():
         print(line)

@@ -58,7 +58,7 @@ class Canned(cf.Executor):
 def measure(n: int) -> dict:
     from lab.engine import study as S
     from lab.engine.cases import run_case
-    from lab.engine.runner import run_studies
+    from lab.engine.runner import execute
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "memory.toml"
@@ -72,14 +72,14 @@ def measure(n: int) -> dict:
         rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         tracemalloc.start()
         t0 = time.perf_counter()
-        tables, stats = run_studies([st], out=Path(tmp) / "out", executor=Canned(record), window=4)
+        tables, stats = execute([st], out=Path(tmp) / "out", executor=Canned(record), window=4)
         wall = time.perf_counter() - t0
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
         store_mb = (Path(tmp) / "out" / "cases.sqlite").stat().st_size / 2**20
         return {
             "trials": n,
-            "rows": len(tables["memory"]),
+            "rows": len(tables["memory"].table),
             "stored": stats.computed,
             "wall_s": round(wall, 1),
             "peak_traced_MB": round(peak / 2**20, 1),

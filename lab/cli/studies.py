@@ -6,7 +6,10 @@ import argparse
 import math
 import sys
 
-from lab.core.models import parse_assignments, parse_model
+import pandas as pd
+
+from lab.core.models import ROBOTS, parse_assignments, parse_model
+from lab.sim.engines import ENGINES
 
 
 def _list(args) -> int:
@@ -55,10 +58,15 @@ def _list(args) -> int:
 
 
 def _print_table(df, stream=None) -> None:
+    """``df`` for the terminal; a missing number (NaN: e.g. no paper number for that
+    controller) is an empty cell, not ``nan``."""
     from tabulate import tabulate
 
+    shown = df.astype(object).where(df.notna(), None)
     print(
-        tabulate(df, headers="keys", tablefmt="simple", showindex=False, floatfmt=".4g"),
+        tabulate(
+            shown, headers="keys", tablefmt="simple", showindex=False, floatfmt=".4g", missingval=""
+        ),
         file=stream or sys.stdout,
     )
 
@@ -71,61 +79,27 @@ def _cli_plugins(args) -> tuple[str, ...]:
     return tuple(controllers.load_plugins(args.plugin or ()))
 
 
-def _is_atlas(name: str) -> bool:
-    from lab.engine import atlas
-
-    return atlas.is_atlas(name)
-
-
-def _run_atlas(name: str, args) -> None:
-    """An atlas study (lab.engine.atlas): kernel rays and controllers' reach."""
-    from lab import run
-    from lab.engine import atlas
-
-    spec = atlas.load(name)
-    _, cover, stats = run.run_atlas(
-        spec,
-        out=args.out,
-        jobs=args.jobs,
-        scheduler=args.scheduler,
-        progress=not args.quiet,
-        retry_errors=args.retry_errors,
-    )
-    print(f"\n{spec.name}: {spec.title}")
-    _print_table(cover)
-    print(f"-> {args.out}/{spec.name}/")
-    print(
-        f"{stats.computed} cases computed, {stats.from_store} from the store "
-        f"({stats.store}), {stats.errors} errors; {stats.wall_s:.1f} s wall on {stats.executor}"
-    )
-
-
 def _run(args) -> int:
     import dataclasses
 
     from lab import run
     from lab.engine import python_study as P
+    from lab.engine import runner
     from lab.engine import study as S
     from lab.reports import export
 
     plugins = _cli_plugins(args)
 
-    names = args.studies or [n for n in S.available() if n.startswith("paper-")] + P.available()
-    atlas_names = [n for n in names if _is_atlas(n)]
-    names = [n for n in names if n not in atlas_names]
-    for n in atlas_names:
-        _run_atlas(n, args)
-    if atlas_names and not names:
-        return 0
+    names = args.studies or [n for n in S.available() + P.available() if n.startswith("paper-")]
     studies, errors = [], []
     for n in names:
         try:
-            st = P.load_any(n)
-            if st.kind != "python":  # a Python study checks its own inputs
-                if plugins:
-                    extra = tuple(p for p in plugins if p not in st.plugins)
-                    st = dataclasses.replace(st, plugins=st.plugins + extra)
-                S.check_runnable(st)
+            # loaded and checked once, whatever its kind: the schema's and the controllers'
+            # mistakes together (the --plugin modules are imported already, so they count)
+            st = runner.load(n)
+            if isinstance(st, S.Study) and plugins:  # travel to the workers with its cases
+                extra = tuple(p for p in plugins if p not in st.plugins)
+                st = dataclasses.replace(st, plugins=st.plugins + extra)
             studies.append(st)
         except ValueError as err:
             errors.append(str(err))
@@ -135,7 +109,7 @@ def _run(args) -> int:
         return 2
     if errors and not args.quiet:
         print(f"running the other {len(studies)} studies", file=sys.stderr)
-    tables, stats = run.run_studies(
+    results, stats = run.run_and_write(
         studies,
         out=args.out,
         jobs=args.jobs,
@@ -145,12 +119,13 @@ def _run(args) -> int:
         retry_errors=args.retry_errors,
     )
     for st in studies:
-        table = tables[st.name]
+        res = results[st.name]
         print(f"\n{st.name}: {st.title}")
-        _print_table(export.summary(table))
-        for note in table.attrs.get("notes", []):
+        _print_table(export.summary(res))
+        for note in res.notes:
             print(f"note: {note}")
-        n_err = int((table.get("error", "") != "").sum()) if "error" in table else 0
+        table = res.table
+        n_err = int((table["error"].fillna("") != "").sum()) if "error" in table else 0
         if n_err:
             print(f"{n_err} row(s) with errors: see the error column")
         print(f"-> {args.out}/{st.name}/")
@@ -168,6 +143,8 @@ def _max_impulse(args) -> int:
     from lab.engine import study as S
 
     builder, model_params = parse_model(args.model)
+    if builder in ROBOTS:
+        return _max_impulse_robot(args, builder, model_params)
     data = {
         "study": {
             "name": f"max-impulse-{args.controller}",
@@ -190,21 +167,25 @@ def _max_impulse(args) -> int:
     }
     if args.latency is not None:
         data["timing"] = {"latency": _latency_arg(args.latency)}
-    st = S.from_dict(data, file="(command line)")
-    S.check_runnable(st)
-    tables, stats = runner.run_studies(
+    if args.engine != "lab":  # the lab's engine is the default: its cases stay the same
+        data["simulation"] = {"engine": args.engine}
+    st = S.from_dict(data, file="(command line)", runnable=True)
+    results, stats = runner.execute(
         [st],
         out=args.out,
         jobs=args.jobs,
         scheduler=args.scheduler,
         progress=not args.quiet,
     )
-    row = tables[st.name].iloc[0]
+    res = results[st.name]
+    row = res.table.iloc[0]
     if not args.quiet:
         cols = ["controller", "max_impulse_Ns", "first_failure_Ns", "first_failure", "monotone"]
         if args.latency is not None:
             cols += ["latency", "period_us", "solve_us_p99", "overruns", "realtime"]
-        _print_table(tables[st.name][cols])
+        _print_table(res.table[cols])
+        for note in res.notes:
+            print(f"note: {note}")
         print(f"{stats.computed} cases computed, {stats.from_store} from the store")
     if row["outcome"] != "bracketed":
         print(f"note: {row['outcome']}", file=sys.stderr)
@@ -215,6 +196,32 @@ def _max_impulse(args) -> int:
     value = float(row["max_impulse_Ns"])
     print("nan" if math.isnan(value) else f"{value:g}")
     return 0 if row["outcome"] == "bracketed" else 1
+
+
+def _max_impulse_robot(args, builder: str, model_params: dict) -> int:
+    """``max-impulse CONTROLLER --model talos``: the bisection of ``humanoid-fig6`` (a
+    force pulse at the torso, the physics verdict, ``--resolution``) with the registry's
+    controller as the template of the whole-body controller (``controllers.make``)."""
+    import controllers
+    from lab.core.models import make_model
+    from studies import humanoid_fig6 as H
+
+    if args.engine != "mujoco" and args.engine != "lab":
+        raise ValueError(f"--engine {args.engine!r} is not allowed for {builder!r}: "
+                         "it runs on mujoco")  # fmt: skip
+    if args.latency not in (None, "ideal"):
+        raise ValueError(f"--latency {args.latency!r} is not allowed for {builder!r}: its "
+                         "trial loop applies each command at its own sample")  # fmt: skip
+    robot = make_model(builder, model_params)
+    ctrl = controllers.make(args.controller, robot, **parse_assignments(args.param, "--param"))
+    res = H.robot_max_impulse(robot, ctrl, 1, args.high, args.resolution)
+    cols = ("max_impulse_Ns", "first_failure_Ns", "first_failure", "solve_us_p99", "realtime")
+    table = pd.DataFrame([{"controller": args.controller, **{c: res[c] for c in cols}}])
+    if not args.quiet:
+        _print_table(table)
+    value = float(res["max_impulse_Ns"])
+    print("nan" if math.isnan(value) else f"{value:g}")
+    return 0 if math.isfinite(value) and math.isfinite(res["first_failure_Ns"]) else 1
 
 
 def _latency_arg(text: str) -> str | float:
@@ -310,6 +317,13 @@ def add_cli(sub) -> None:
         help="timing model: ideal (the paper's, default), one_period (each command acts one "
         "control period after its sample; continuous controllers sampled at 1 kHz), or a "
         "latency in seconds; adds the real-time columns",
+    )
+    mi.add_argument(
+        "--engine",
+        default="lab",
+        choices=tuple(ENGINES),
+        help="simulation engine ([simulation] engine): lab (the lab's compiled RK4 with the "
+        "paper's foot rule, default) or mujoco (the chain on a box foot)",
     )
     _common(mi)
     mi.set_defaults(func=_max_impulse)

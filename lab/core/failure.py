@@ -14,7 +14,8 @@ import numpy as np
 
 from lab.core.params import check_foot, check_positive
 
-FAILURES = ("cop", "lift", "fall", "slip")
+# "simulator": a second engine's numerical breakdown (a MuJoCo instability), never the rule
+FAILURES = ("cop", "lift", "fall", "slip", "simulator")
 
 
 @dataclass(frozen=True)

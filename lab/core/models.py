@@ -21,6 +21,7 @@ holding the lean is negative).
 
 from __future__ import annotations
 
+import importlib
 import tomllib
 from dataclasses import dataclass
 from types import MappingProxyType, SimpleNamespace
@@ -192,11 +193,14 @@ class Model:
     ``model.fn.<name>`` are the named Functions (``M, N, forward_dynamics, com, grf,
     cop_terms, cop, cop_rate_terms, ankle_range, energy, joints, outputs, point<i>,
     linearization``); they accept numbers or CasADi expressions.  The methods below
-    are their numeric faces and return numpy arrays.
+    are their numeric faces and return numpy arrays.  ``engines`` names the simulation
+    engines (:data:`lab.sim.engines.ENGINES`) that can run it: a planar chain runs in
+    the lab's own and in MuJoCo.
     """
 
     params: ChainParams
     fn: SimpleNamespace
+    engines: tuple[str, ...] = ("lab", "mujoco")
 
     @property
     def name(self) -> str:
@@ -313,6 +317,13 @@ MODEL_PARAMS = {
 }
 
 
+# Robots that are not chains: name -> (module, function) building them (MuJoCo only;
+# imported on first use, so the planar lab never loads a robot's description).
+ROBOTS = {
+    "talos": ("lab.core.humanoid", "talos"),
+}
+
+
 def _table_ii_params() -> dict:
     t = paper_data()["table_II"]
     return {"m1": t["m1_kg"], "m2": t["m2_kg"], "L1": t["L1_m"], "L2": t["L2_m"]}
@@ -328,6 +339,11 @@ MODEL_ALIASES = {
 
 def model_params(builder: str, params: dict | None = None) -> ChainParams:
     """The :class:`ChainParams` of model ``builder`` (a name of :data:`MODEL_PARAMS`)."""
+    if builder in ROBOTS:
+        raise ValueError(
+            f"model builder = {builder!r} is not allowed here: it is a robot of the MuJoCo "
+            "engine (lab.core.models.make_model builds it), not a chain with ChainParams"
+        )
     if builder not in MODEL_PARAMS:
         raise ValueError(
             f"model builder = {builder!r} is not allowed: choose one of {', '.join(MODEL_PARAMS)}"
@@ -337,7 +353,16 @@ def model_params(builder: str, params: dict | None = None) -> ChainParams:
 
 
 def make_model(builder: str, params: dict | None = None) -> Model:
-    """Model ``builder`` built with ``params``: ``make_model("double_pendulum", {"m1": 30})``."""
+    """Model ``builder`` built with ``params``: ``make_model("double_pendulum", {"m1": 30})``;
+    a robot of :data:`ROBOTS` (``make_model("talos")``) takes no parameters."""
+    if builder in ROBOTS:
+        if params:
+            raise ValueError(
+                f"model params = {params!r} are not allowed for the robot {builder!r}: "
+                "it takes none"
+            )
+        module, name = ROBOTS[builder]
+        return getattr(importlib.import_module(module), name)()
     return build_model(model_params(builder, params))
 
 
@@ -347,7 +372,7 @@ def parse_model(text: str) -> tuple[str, dict]:
     name, _, rest = text.partition(":")
     builder, params = MODEL_ALIASES.get(name, (name, {}))
     params = {**params, **parse_assignments([p for p in rest.split(",") if p], "--model parameter")}
-    if builder not in MODEL_PARAMS:
+    if builder not in MODEL_PARAMS and builder not in ROBOTS:
         model_params(builder)  # the error that names the choices
     return builder, params
 

@@ -11,6 +11,7 @@ description, so a store never serves results computed by other code.
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import socket
 import threading
@@ -19,6 +20,7 @@ from collections.abc import Iterable
 
 from lab.core.disturbances import from_description
 from lab.core.paper import ROOT
+from lab.engine.spec import CRITERIA
 from lab.engine.store import canonical_json, case_key
 
 # The hash of every source that can change a result is part of every case
@@ -108,18 +110,19 @@ def _controller(model_desc: dict, ctrl_desc: dict, plugins: list[str] = ()):
     return model, ctrl
 
 
-def _run_trial(desc: dict) -> tuple[dict, bytes | None]:
+def _run_trial(desc: dict):
     from lab.core.failure import FailureCriteria
-    from lab.engine.store import frame_to_bytes
     from lab.sim.imperfections import Actuation, Sensing
     from lab.sim.metrics import trajectory_metrics
     from lab.sim.simulate import simulate
 
     model, ctrl = _controller(desc["model"], desc["controller"], desc.get("plugins", ()))
-    f = dict(desc["failure"])
-    f["foot_m"] = tuple(f["foot_m"])
-    criteria = FailureCriteria(**f)
+    criteria = FailureCriteria(**desc["failure"])
     sim = desc["simulation"]
+    engine = sim.get("engine", "lab")
+    # The lab's engine is simulate's default: its trials call simulate as they always
+    # have; another engine gets its name and the case's contact.
+    other = {} if engine == "lab" else {"engine": engine, "contact": _contact(desc)}
     traj = simulate(
         _plant(desc["model"], desc.get("plant")),  # the controller keeps the nominal model
         ctrl,
@@ -130,32 +133,82 @@ def _run_trial(desc: dict) -> tuple[dict, bytes | None]:
         criteria=criteria,
         sensing=Sensing(**desc.get("sensing", {})),
         actuation=Actuation(**desc.get("actuation", {})),
-        stop_on_failure=True,  # the metrics stop at the failure anyway
+        # the metrics stop at the rule's failure anyway; a physics verdict needs the
+        # whole trial (what the body and the foot did after the rule's failure)
+        stop_on_failure=sim.get("criterion", "rule") == "rule",
         latency=desc.get("timing", {}).get("latency", "ideal"),
         x0=desc.get("x0"),  # a start state (the atlas); absent: upright rest
+        **other,
     )
     period = getattr(ctrl, "period_s", None) if ctrl.kind == "sampled" else None
     metrics = trajectory_metrics(traj, criteria, period)
-    blob = None
-    if desc.get("trajectory_dt_s"):
-        every = max(1, int(round(desc["trajectory_dt_s"] / traj.meta["record_dt"])))
-        blob = frame_to_bytes(traj.to_frame(every=every))
-    return metrics, blob
+    return verdict(metrics, traj.meta, sim.get("criterion", "rule")), traj
 
 
-def _run_bound(desc: dict) -> tuple[dict, None]:
+# The contact quantities an engine with a foot body reports in its trajectory's meta,
+# recorded with the case when present (absent for the lab's engine).
+CONTACT_KEYS = ("first_roll_s", "max_foot_pitch_rad", "max_slip_m")
+
+
+def verdict(metrics: dict, meta: dict, criterion: str = "rule") -> dict:
+    """A trial's metrics with its verdict by ``criterion``: ``"rule"`` keeps the
+    failure criteria's (the paper's foot rule, :mod:`lab.core.failure`); ``"physics"``
+    takes the engine's own, ``meta["physics"] = {"failure": str | None,
+    "failure_time": float | None, "detail": str}`` (a trial with no such verdict is
+    an error).  The contact quantities of :data:`CONTACT_KEYS` in ``meta`` join the
+    metrics (None: NaN, e.g. a foot that never rolled)."""
+    if criterion not in CRITERIA:
+        raise ValueError(
+            f"criterion = {criterion!r} is not allowed: choose one of {', '.join(CRITERIA)}"
+        )
+    out = dict(metrics)
+    if criterion == "physics":
+        phys = meta.get("physics")
+        if not isinstance(phys, dict) or "failure" not in phys:
+            raise ValueError(
+                f"criterion = 'physics', but the engine {meta.get('engine', 'lab')!r} gave "
+                "no physical verdict (meta['physics'])"
+            )
+        t = phys.get("failure_time")
+        out["survived"] = phys["failure"] is None
+        out["failure"] = phys["failure"] or ""
+        out["failure_time_s"] = math.nan if t is None else float(t)
+        out["failure_detail"] = phys.get("detail") or ""
+    for key in CONTACT_KEYS:
+        if key in meta:
+            out[key] = math.nan if meta[key] is None else float(meta[key])
+    return out
+
+
+def _contact(desc: dict):
+    from lab.core.contact import Contact
+
+    return Contact(**desc.get("contact", {}))
+
+
+def _trajectory_blob(traj, dt_s: float | None) -> bytes | None:
+    """The trajectory's frame every ``dt_s`` [s] (whole records), stored with the case;
+    None when the case keeps no trajectory."""
+    from lab.engine.store import frame_to_bytes
+
+    if not dt_s:
+        return None
+    every = max(1, int(round(dt_s / traj.meta["record_dt"])))
+    return frame_to_bytes(traj.to_frame(every=every))
+
+
+def _run_bound(desc: dict):
     from lab.analysis.bound import recoverability_bound
     from lab.core.failure import FailureCriteria
 
     model = _model(desc["model"])
     p = desc["disturbance_point"]
-    f = dict(desc["failure"])
-    f["foot_m"] = tuple(f["foot_m"])
+    criteria = FailureCriteria(**desc["failure"])
     res = recoverability_bound(
         model,
         disturbance_point=(p["link"], p["at_frac"]),
-        foot=f["foot_m"],
-        criteria=FailureCriteria(**f),
+        foot=criteria.foot_m,
+        criteria=criteria,
         **desc["params"],
     )
     return {
@@ -165,34 +218,26 @@ def _run_bound(desc: dict) -> tuple[dict, None]:
     }, None
 
 
-def _run_python(desc: dict) -> tuple[dict, bytes | None]:
+def _run_python(desc: dict):
     """A Python study (:mod:`lab.engine.python_study`): the module's ``run(study,
     **variant)``; its summary is the result, its trajectory the frame."""
     import importlib
 
-    from lab.engine.store import frame_to_bytes
-
     res = importlib.import_module(desc["module"]).run(desc["study"], **desc["variant"])
-    blob = None
-    if desc.get("trajectory_dt_s"):
-        traj = res["trajectory"]
-        every = max(1, int(round(desc["trajectory_dt_s"] / traj.meta["record_dt"])))
-        blob = frame_to_bytes(traj.to_frame(every=every))
-    return dict(res["summary"]), blob
+    return dict(res["summary"]), res.get("trajectory")
 
 
-def _run_kernel_ray(desc: dict) -> tuple[dict, None]:
+def _run_kernel_ray(desc: dict):
     """The kernel along ``desc["direction"]`` (:func:`lab.analysis.kernel.kernel_ray`)."""
     from lab.analysis.kernel import kernel_ray
     from lab.core.failure import FailureCriteria
 
-    f = dict(desc["failure"])
-    f["foot_m"] = tuple(f["foot_m"])
+    criteria = FailureCriteria(**desc["failure"])
     res = kernel_ray(
         _model(desc["model"]),
         desc["direction"],
-        foot=f["foot_m"],
-        criteria=FailureCriteria(**f),
+        foot=criteria.foot_m,
+        criteria=criteria,
         **desc["params"],
     )
     return {
@@ -204,25 +249,58 @@ def _run_kernel_ray(desc: dict) -> tuple[dict, None]:
     }, None
 
 
+def _run_kernel_rays(desc: dict):
+    """The kernel along every ``desc["directions"]`` in order, each ray warm-started
+    from its neighbour (:func:`lab.analysis.kernel.kernel_rays`): lists, one per ray."""
+    from lab.analysis.kernel import kernel_rays
+    from lab.core.failure import FailureCriteria
+
+    criteria = FailureCriteria(**desc["failure"])
+    res = kernel_rays(
+        _model(desc["model"]),
+        desc["directions"],
+        foot=criteria.foot_m,
+        criteria=criteria,
+        **desc["params"],
+    )
+    return {
+        "kernel_scale": [float(r.scale) for r in res],
+        "kernel_success": [bool(r.success) for r in res],
+        "kernel_status": [str(r.status) for r in res],
+        "kernel_wall_s": [float(r.wall_time_s) for r in res],
+        "kernel_iterations": [int(r.iterations) for r in res],
+        "max_scaled_violation": [float(r.max_scaled_violation) for r in res],
+    }, None
+
+
+# case kind -> desc -> (result, Trajectory or None)
+CASE_KINDS = {
+    "trial": _run_trial,
+    "bound": _run_bound,
+    "python": _run_python,
+    "kernel_ray": _run_kernel_ray,
+    "kernel_rays": _run_kernel_rays,
+}
+
+
 def run_case(desc: dict) -> dict:
     """Run one case from its description (in a worker).  Never raises: an exception
-    or a non-finite state becomes ``status = "error"`` with the error text."""
+    or a non-finite state becomes ``status = "error"`` with the error text.  A case
+    that keeps its trajectory (``trajectory_dt_s``) stores its frame, built here."""
     import traceback
 
     t0 = time.perf_counter()
     rec = {"key": case_key(desc), "worker": f"{socket.gethostname()}:{os.getpid()}"}
     try:
         with _LOCK:
-            if desc["kind"] == "trial":
-                result, blob = _run_trial(desc)
-            elif desc["kind"] == "bound":
-                result, blob = _run_bound(desc)
-            elif desc["kind"] == "python":
-                result, blob = _run_python(desc)
-            elif desc["kind"] == "kernel_ray":
-                result, blob = _run_kernel_ray(desc)
-            else:
-                raise ValueError(f"case kind {desc['kind']!r} is unknown")
+            run = CASE_KINDS.get(desc["kind"])
+            if run is None:
+                raise ValueError(
+                    f"case kind = {desc['kind']!r} is not allowed: choose one of "
+                    f"{', '.join(map(repr, CASE_KINDS))}"
+                )
+            result, traj = run(desc)
+            blob = _trajectory_blob(traj, desc.get("trajectory_dt_s")) if traj is not None else None
         rec.update(status="ok", result=result, trajectory=blob, error=None)
     except Exception as err:  # noqa: BLE001 - recorded, the study goes on
         tb = traceback.format_exc(limit=4)

@@ -46,7 +46,7 @@ def make_executor(jobs: int | None = None, scheduler: str | None = None):
     """Yield ``(executor, description, window)``: a Dask cluster's executor if
     ``scheduler`` is given, else in-process for ``jobs == 1``, else a process pool of
     ``jobs`` workers (default: the number of cores).  ``window`` is how many cases the
-    driver keeps submitted at once (see :class:`_Driver`)."""
+    driver keeps submitted at once (see :class:`lab.engine.session.Driver`)."""
     if scheduler:
         try:
             from dask.distributed import Client

@@ -29,11 +29,15 @@ def base_desc(
             "t_final_s": study.simulation.t_final_s,
             "dt_s": study.simulation.dt_s,
             "record_dt_s": study.simulation.record_dt_s,
+            "engine": study.world(c).engine,
+            "criterion": study.world(c).criterion,
         },
         "failure": S.params_dict(study.failure),
         "trajectory_dt_s": study.output.trajectory_dt_s if study.output.trajectories else None,
         "code": fingerprint,
     }
+    if study.contact is not None and study.world(c).engine != "lab":
+        desc["contact"] = S.params_dict(study.contact)  # a foot body: its contact is the case's
     if study.plugins:  # the worker imports them before building the controller
         desc["plugins"] = list(study.plugins)
     # Only non-empty imperfections enter the description: an ideal entry is then the
@@ -56,6 +60,7 @@ def dist_desc(study: S.Study, link=None, at_frac=None, **magnitude) -> dict:
         "at_frac": d.at_frac if at_frac is None else at_frac,
         "t_s": d.t_s,
         **magnitude,
+        **({} if d.pulse_s is None else {"pulse_s": d.pulse_s}),
     }
 
 
@@ -118,17 +123,47 @@ def bound_desc(study: S.Study, fingerprint: str) -> dict:
     }
 
 
+@dataclass(frozen=True)
+class PaperNumber:
+    """The paper's largest survivable impulse for a row, and where it comes from."""
+
+    value: float
+    note: str
+
+
+@dataclass(frozen=True)
+class GridPart:
+    """One controller and imperfection of a grid: its static columns, the paper's
+    number and the base description its cases add a disturbance to."""
+
+    static: dict
+    paper: PaperNumber
+    base: dict
+
+
+@dataclass
+class SearchRow:
+    """One controller and imperfection of a search: its static columns, the paper's
+    number, the search, the stored record of each grid index answered and the indices
+    asked for."""
+
+    static: dict
+    paper: PaperNumber
+    search: Search
+    who: tuple[str, str]
+    records: dict[int, dict] = field(default_factory=dict)
+    asked: set[int] = field(default_factory=set)
+
+
 @dataclass
 class StudyRun:
     """The driver's bookkeeping for one study: nothing per grid case.  A grid is
-    kept as its (static columns, base description) per controller and imperfection;
-    its cases are regenerated from the plan (:func:`grid_descs`) when they are
-    submitted and again when the table reads them from the store."""
+    kept as a :class:`GridPart` per controller and imperfection; its cases are
+    regenerated from the plan (:func:`grid_descs`) when they are submitted and again
+    when the table reads them from the store."""
 
     study: S.Study
-    rows: list[dict] = field(default_factory=list)  # a search's or a Python study's
-    grids: list[tuple[dict, dict]] = field(default_factory=list)  # (static, base) per grid
-    searches: list[tuple[S.ControllerSpec, Search, dict]] = field(default_factory=list)
+    grids: list[GridPart] = field(default_factory=list)
+    searches: list[SearchRow] = field(default_factory=list)
     bound: dict | None = None
     notes: list[str] = field(default_factory=list)
-    errors: int = 0

@@ -6,13 +6,20 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 
 import pandas as pd
 
 from lab.core.paper import paper_max_impulse
 from lab.engine import study as S
-from lab.engine.plan import StudyRun, iter_grid_disturbances, model_label
-from lab.engine.search import Search
+from lab.engine.plan import (
+    GridPart,
+    PaperNumber,
+    SearchRow,
+    StudyRun,
+    iter_grid_disturbances,
+    model_label,
+)
 from lab.engine.store import Store, case_key
 
 # Rows turned into a frame at a time: the table never holds more than this many rows
@@ -35,10 +42,27 @@ TIMING_COLUMNS = (
 REALTIME_COLUMNS = ("period_us", "solve_us_p99", "overruns", "realtime")
 
 
+@dataclass
+class StudyTable:
+    """What a study's run gives its reports: the tidy ``table`` and its ``notes``
+    together, the stored cases behind it (``case_keys``: the rows' own, or a Python
+    study's one case), the count of errored cases, the study's ``kind`` (as
+    ``study.kind`` says it) and any further tables of that kind (the atlas's
+    ``coverage``)."""
+
+    table: pd.DataFrame
+    notes: list[str] = field(default_factory=list)
+    case_keys: list[str] = field(default_factory=list)
+    errors: int = 0
+    kind: str = ""
+    extra: dict[str, pd.DataFrame] = field(default_factory=dict)
+
+
 def static_columns(
     study: S.Study, c: S.ControllerSpec, paper: dict, imp: S.ImperfectionSpec | None = None
-) -> dict:
-    value, note = paper_max_impulse(c.paper, paper)
+) -> tuple[dict, PaperNumber]:
+    """The columns every row of ``c`` (with ``imp``) shares, and the paper's number."""
+    number = PaperNumber(*paper_max_impulse(c.paper, paper))
     d = study.disturbance
     cols = {
         "study": study.name,
@@ -49,15 +73,16 @@ def static_columns(
         "push_link": d.link,
         "push_at_frac": d.at_frac,
         "push_time_s": d.t_s,
-        "_paper": (value, note),
     }
+    if study.worlds:  # the world of the row: its engine and the verdict that judged it
+        cols["engine"], cols["criterion"] = c.world.engine, c.world.criterion
     if imp is not None:
         cols["imperfection"] = imp.name
         cols["seed"] = math.nan if imp.seed is None else imp.seed
         if imp.sensing or imp.actuation or imp.plant:
             # the paper's numbers are for the ideal case only
-            cols["_paper"] = (math.nan, "the paper has no imperfect case")
-    return cols
+            number = PaperNumber(math.nan, "the paper has no imperfect case")
+    return cols, number
 
 
 def _metric_columns(rec: dict | None, timing: bool = True) -> dict:
@@ -71,74 +96,73 @@ def _metric_columns(rec: dict | None, timing: bool = True) -> dict:
     return {**res, "error": ""}
 
 
-def study_table(r: StudyRun, store: Store | None = None, chunk: int | None = None) -> pd.DataFrame:
-    """The table of ``r``: a search's rows from its records, a grid's rows from the
-    results in ``store`` (its cases regenerated from the plan, read ``chunk`` rows at
-    a time, so a long grid is never held whole as records or dicts)."""
+def study_table(r: StudyRun, store: Store | None = None, chunk: int | None = None) -> StudyTable:
+    """The table of ``r`` and its notes: a search's rows from its records, a grid's
+    rows from the results in ``store`` (its cases regenerated from the plan, read
+    ``chunk`` rows at a time, so a long grid is never held whole as records or dicts)."""
     st = r.study
+    notes = list(r.notes)
     bound_Ns = math.nan
     if r.bound is not None and r.bound.get("status") == "ok":
         res = r.bound["result"]
         bound_Ns = float(res["bound_Ns"])
-        r.notes.append(
+        notes.append(
             f"bound_Ns: lab.recoverability_bound with the study's model, push point and "
             f"failure criteria (status {res.get('bound_status', '')!r})"
         )
         if not res.get("bound_success", True):
-            r.notes.append("bound_Ns: the bound's solver did not report success; read with care")
+            notes.append("bound_Ns: the bound's solver did not report success; read with care")
     elif r.bound is not None and r.bound.get("status") == "error":
         first = (r.bound.get("error") or "").splitlines()[0]
-        r.notes.append(f"bound_Ns is NaN: lab.recoverability_bound failed: {first}")
+        notes.append(f"bound_Ns is NaN: lab.recoverability_bound failed: {first}")
+    errors = [0]
     if st.search is not None:
-        df = pd.DataFrame.from_records([_search_row(st, row, bound_Ns) for row in r.rows])
+        df = pd.DataFrame.from_records([_search_row(st, row, bound_Ns) for row in r.searches])
+        errors[0] = sum(len(row.search.errors) for row in r.searches)
     else:
         if r.grids and store is None:
             raise ValueError("study_table: store = None, but a grid's rows are read from the store")
-        errors = [0]
 
         def records() -> Iterator[dict]:
             errors[0] = 0
-            for row, rec in _grid_rows(r, store):
+            for part, row, rec in _grid_rows(r, store):
                 if rec is not None and rec["status"] != "ok":
                     errors[0] += 1
-                yield _grid_row(st, row, rec, bound_Ns)
+                yield _grid_row(st, part, row, rec, bound_Ns)
 
         df = records_frame(records, chunk or TABLE_CHUNK, order=_column_order)
-        r.errors += errors[0]
     order = _column_order(df.columns)
     if list(df.columns) != order:  # a grid's frame is in order already
         df = df[order]
-    df.attrs["notes"] = list(r.notes)
-    df.attrs["study"] = st.name
-    return df
+    keys = [k for k in df["case_key"] if k] if "case_key" in df else []
+    return StudyTable(df, notes, keys, errors[0], st.kind)
 
 
-def _grid_rows(r: StudyRun, store: Store) -> Iterator[tuple[dict, dict | None]]:
-    """(row, stored record) of every grid case, in the plan's order."""
+def _grid_rows(r: StudyRun, store: Store) -> Iterator[tuple[GridPart, dict, dict | None]]:
+    """(part, row, stored record) of every grid case, in the plan's order."""
     magnitude = ("impulse_Ns", "force_N", "duration_s")
-    for static, base in r.grids:
+    for part in r.grids:
         for dist in iter_grid_disturbances(r.study):
-            row = {**static, **{k: v for k, v in dist.items() if k in magnitude}}
+            row = {**part.static, **{k: v for k, v in dist.items() if k in magnitude}}
             row["push_link"], row["push_at_frac"] = dist["link"], dist["at_frac"]
-            yield row, store.get(case_key({**base, "disturbance": dist}))
+            yield part, row, store.get(case_key({**part.base, "disturbance": dist}))
 
 
-def _search_row(st: S.Study, row: dict, bound_Ns: float) -> dict:
-    value, note = row["_paper"]
-    out = {k: v for k, v in row.items() if not k.startswith("_")}
-    search: Search = row["_search"]
+def _search_row(st: S.Study, row: SearchRow, bound_Ns: float) -> dict:
+    out = dict(row.static)
+    search = row.search
     out.update(search.summary())
-    at_max = row["_recs"].get(search.lo) if search.lo is not None else None
-    at_fail = row["_recs"].get(search.hi) if search.hi is not None else None
+    at_max = row.records.get(search.lo) if search.lo is not None else None
+    at_fail = row.records.get(search.hi) if search.hi is not None else None
     fail_metrics = _metric_columns(at_fail)
     out["first_failure"] = fail_metrics.get("failure", "")
     out["first_failure_time_s"] = fail_metrics.get("failure_time_s", math.nan)
     out["first_failure_detail"] = fail_metrics.get("failure_detail", "")
     errs = [e.splitlines()[0] for e in search.errors.values()]
     out["error"] = errs[0] if errs else ""
-    out["paper_max_impulse_Ns"] = value
-    out["paper_note"] = note
-    out["diff_from_paper_Ns"] = out["max_impulse_Ns"] - value
+    out["paper_max_impulse_Ns"] = row.paper.value
+    out["paper_note"] = row.paper.note
+    out["diff_from_paper_Ns"] = out["max_impulse_Ns"] - row.paper.value
     out["bound_Ns"] = bound_Ns
     out["fraction_of_bound"] = out["max_impulse_Ns"] / bound_Ns
     m = _metric_columns(at_max, st.timing is not None)
@@ -147,13 +171,41 @@ def _search_row(st: S.Study, row: dict, bound_Ns: float) -> dict:
     for drop in ("survived", "failure", "failure_time_s", "failure_detail", "error"):
         m.pop(drop, None)
     out.update(m)
+    out.update(contact_columns(row))
     out["case_key"] = at_max["key"] if at_max else ""
     return out
 
 
-def _grid_row(st: S.Study, row: dict, rec: dict | None, bound_Ns: float) -> dict:
-    value, note = row["_paper"]
-    out = {k: v for k, v in row.items() if not k.startswith("_")}
+def contact_columns(row: SearchRow) -> dict:
+    """A search's contact columns, where its trials recorded the foot's contact (an
+    engine with a foot body; none for the lab's engine): ``first_foot_roll_Ns``, the
+    smallest impulse tried whose trial rolled the foot (``first_roll_s`` not NaN; NaN
+    if none did), and ``max_foot_pitch_rad``, the largest foot pitch among the
+    recovered trials up to ``max_impulse_Ns``."""
+    tried = sorted(
+        (
+            (row.search.value(k), rec["result"])
+            for k, rec in row.records.items()
+            if rec["status"] == "ok" and "first_roll_s" in rec["result"]
+        ),
+        key=lambda pair: pair[0],
+    )
+    if not tried:
+        return {}
+    rolled = [x for x, res in tried if not math.isnan(res["first_roll_s"])]
+    lo = row.search.lo
+    top = row.search.value(lo) if lo is not None else -math.inf
+    pitches = [
+        res["max_foot_pitch_rad"] for x, res in tried if res["survived"] and x <= top
+    ]
+    return {
+        "first_foot_roll_Ns": rolled[0] if rolled else math.nan,
+        "max_foot_pitch_rad": max(pitches) if pitches else math.nan,
+    }
+
+
+def _grid_row(st: S.Study, part: GridPart, row: dict, rec: dict | None, bound_Ns: float) -> dict:
+    out = dict(row)
     out.update(
         {
             "impulse_Ns": out.get("impulse_Ns", math.nan)
@@ -164,8 +216,8 @@ def _grid_row(st: S.Study, row: dict, rec: dict | None, bound_Ns: float) -> dict
     out.update(_metric_columns(rec, st.timing is not None))
     if st.timing is not None:
         out["latency"] = _latency_label(st.timing.latency)
-    out["paper_max_impulse_Ns"] = value
-    out["paper_note"] = note
+    out["paper_max_impulse_Ns"] = part.paper.value
+    out["paper_note"] = part.paper.note
     out["bound_Ns"] = bound_Ns
     out["fraction_of_bound"] = out["impulse_Ns"] / bound_Ns
     out["case_key"] = rec["key"] if rec else ""

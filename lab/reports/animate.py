@@ -17,7 +17,10 @@ store to :func:`render`.
 
 Every panel draws the foot and its CoP limits; each body's CoP is a dot on the
 foot, in the body's colour, red where the CoP sits on an edge (within
-:data:`EDGE_TOL_M`) or beyond it.
+:data:`EDGE_TOL_M`) or beyond it.  A trajectory of the MuJoCo engine, whose foot is a
+body, draws the foot where it was (its recorded ``foot_pitch_rad``, ``foot_slip_m``,
+``foot_lift_m``: :func:`foot_outline`) and the chain standing on it: rolling onto its
+toe, sliding, lifting.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lab.core.contact import Contact
 from lab.reports import atomic
 
 FOOT_M = (-0.1, 0.1)  # [m] the paper's CoP interval (Section III)
@@ -60,6 +64,23 @@ class Body:
     color: str
     label: str
     lw: float = 3.0
+    foot: np.ndarray | None = None  # (frames, 2, 5) the sole's outline, when it moves
+
+
+def foot_outline(pitch, slip, lift, foot_m, ankle_height_m: float) -> np.ndarray:
+    """(n, 2, 5) the closed outline of a box foot spanning ``foot_m`` (heel, toe) about
+    the ankle and ``ankle_height_m`` deep, its ankle at ``(slip, lift)`` and the box
+    turned by ``pitch`` about the ankle (the lab's sign: positive moves its top toward
+    +x, so a point ``(x, z)`` of the foot goes to ``(x cos p + z sin p, -x sin p + z cos p)``)."""
+    heel, toe = foot_m
+    h = ankle_height_m
+    cx = np.array([heel, toe, toe, heel, heel])
+    cz = np.array([-h, -h, 0.0, 0.0, -h])
+    p = np.asarray(pitch, float)[:, None]
+    c, s = np.cos(p), np.sin(p)
+    x = cx * c + cz * s + np.asarray(slip, float)[:, None]
+    z = -cx * s + cz * c + np.asarray(lift, float)[:, None]
+    return np.stack([x, z], axis=1)
 
 
 @dataclass(frozen=True)
@@ -69,6 +90,7 @@ class Panel:
     bodies: tuple[Body, ...]
     title: str = ""
     foot_m: tuple[float, float] = FOOT_M
+    view: tuple[float, float, float, float] | None = None  # (x0, x1, z0, z1) [m]: a zoom
 
 
 def on_edge(cop, foot_m=FOOT_M, tol: float = EDGE_TOL_M):
@@ -108,7 +130,7 @@ class Animator:
         n = len(self.panels)
         self.fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.8), squeeze=False)
         self.axes = axes[0]
-        self.lines, self.dots = [], []
+        self.lines, self.dots, self.feet = [], [], []
         for ax, panel in zip(self.axes, self.panels):
             self._setup_axes(ax, panel)
             lines, dots = [], []
@@ -117,6 +139,9 @@ class Animator:
                 (dot,) = ax.plot([], [], "o", color=b.color, ms=7, zorder=5)
                 lines.append(ln)
                 dots.append(dot)
+                if b.foot is not None:
+                    (ft,) = ax.fill(b.foot[0, 0], b.foot[0, 1], color="0.35", zorder=3)
+                    self.feet.append((b, ft))
             ax.legend(loc="upper left", fontsize=7, frameon=False)
             self.lines.append(lines)
             self.dots.append(dots)
@@ -131,11 +156,14 @@ class Animator:
         height = max(float(np.nanmax(b.joints[:, 1, :])) for b in panel.bodies)
         reach = max(float(np.nanmax(np.abs(b.joints[:, 0, :]))) for b in panel.bodies)
         half = max(0.6 * height, reach + 0.1, 2 * max(-lo, hi))
-        ax.set_xlim(-half, half)
-        ax.set_ylim(-0.12 * height, 1.1 * height)
+        ax.set_xlim(*(panel.view[:2] if panel.view else (-half, half)))
+        ax.set_ylim(*(panel.view[2:] if panel.view else (-0.12 * height, 1.1 * height)))
         ax.set_aspect("equal")
-        ax.axhline(-0.02, color="0.8", lw=0.8)  # the ground
-        ax.plot([lo, hi], [-0.01, -0.01], color="0.35", lw=5, solid_capstyle="butt")  # foot
+        moving = [b.foot for b in panel.bodies if b.foot is not None]
+        ground = float(np.nanmin(moving[0][0, 1])) if moving else -0.02
+        ax.axhline(ground, color="0.8", lw=0.8)  # the ground
+        if not moving:  # the paper's foot, pinned: a bar; a moving foot is drawn per frame
+            ax.plot([lo, hi], [-0.01, -0.01], color="0.35", lw=5, solid_capstyle="butt")
         for edge in (lo, hi):  # the CoP limits
             ax.plot([edge, edge], [-0.05, 0.03], color="0.35", lw=1)
         ax.set_title(panel.title, fontsize=9)
@@ -155,6 +183,9 @@ class Animator:
                 dot.set_data([b.cop[k]], [self.dot_z(j)])
                 dot.set_color(cop_color(b.cop[k], b.color, panel.foot_m))
                 artists += [ln, dot]
+        for b, ft in self.feet:
+            ft.set_xy(b.foot[k].T)
+            artists.append(ft)
         self.clock.set_text(f"t = {self.frame_t[k]:.2f} s")
         return artists + [self.clock]
 
@@ -197,13 +228,28 @@ def study_of(target: str) -> str:
     return FIGURE_STUDIES[key] if key else target
 
 
-def frame_body(model, frame, color, label, frame_t, lw=3.0) -> Body:
+def frame_body(
+    model, frame, color, label, frame_t, lw=3.0, foot_m=FOOT_M, ankle_height_m=None
+) -> Body:
     """A :class:`Body` of ``model`` from a stored trajectory frame (``t_s``,
-    ``q<i>_rad``, ``cop_m``)."""
+    ``q<i>_rad``, ``cop_m``; a MuJoCo trial's ``foot_*`` columns move the foot, whose
+    ``q0`` is measured from the foot: the chain is drawn turned by the foot's pitch and
+    standing on its ankle)."""
+    t = frame["t_s"].to_numpy()
     q = np.stack([frame[f"q{i}_rad"].to_numpy() for i in range(model.nq)], axis=1)
-    return body(
-        model, frame["t_s"].to_numpy(), q, frame["cop_m"].to_numpy(), color, label, frame_t, lw
-    )
+    cop = frame["cop_m"].to_numpy()
+    if "foot_pitch_rad" not in frame:
+        return body(model, t, q, cop, color, label, frame_t, lw)
+    idx = np.searchsorted(t, frame_t - 1e-9).clip(0, len(t) - 1)
+    pose = [np.nan_to_num(frame[c].to_numpy()[idx]) for c in ("foot_pitch_rad", "foot_slip_m")]
+    lift = frame["foot_lift_m"].to_numpy()[idx] if "foot_lift_m" in frame else 0 * pose[0]
+    pitch, slip, lift = pose[0], pose[1], np.nan_to_num(lift)
+    qa = q[idx].copy()
+    qa[:, 0] += pitch
+    joints = np.stack([model.joints(qk) for qk in qa]) + np.stack([slip, lift], axis=1)[:, :, None]
+    h = Contact().ankle_height_m if ankle_height_m is None else ankle_height_m
+    foot = foot_outline(pitch, slip, lift, foot_m, h)
+    return Body(joints=joints, cop=cop[idx], color=color, label=label, lw=lw, foot=foot)
 
 
 def tracking_panel(frame, robot, frame_t, title: str = "") -> Panel:
@@ -260,10 +306,23 @@ def study_panels(study, table, store, frame_t, labels=None, titles="{outcome}") 
             name if variant == "default" else f"{name} ({variant})"
         )
         color = CONTROLLER_COLORS.get(name) or next(others)
-        b = frame_body(model, frame, color, label, frame_t)
+        declared = getattr(study, "contact", None)  # the study's [contact], as pairs
+        h = Contact(**dict(declared or {})).ankle_height_m
+        b = frame_body(model, frame, color, label, frame_t, foot_m=foot, ankle_height_m=h)
         title = titles.format(label=label, outcome=_outcome(row))
         panels.append(Panel((b,), title, foot))
+        if b.foot is not None:  # a foot that moves: beside the body, the foot up close
+            pitch = float(np.nanmax(np.abs(frame["foot_pitch_rad"].to_numpy())))
+            panels.append(Panel((b,), f"its foot (rolls up to {pitch:.3f} rad)", foot,
+                                view=foot_view(foot, h)))  # fmt: skip
     return panels
+
+
+def foot_view(foot_m, ankle_height_m: float) -> tuple[float, float, float, float]:
+    """(x0, x1, z0, z1) [m]: the foot and a little of the leg above it, up close."""
+    lo, hi = foot_m
+    span = hi - lo
+    return (lo - 0.25 * span, hi + 0.25 * span, -2 * ankle_height_m, 0.5 * span)
 
 
 def animate_study(
@@ -329,10 +388,10 @@ def fig8(study, table, store, path, fps=20.0, speed=0.5, t_end=3.0) -> Path:
     )
 
 
-def fig15(study, table, store, path, fps=20.0, speed=0.5, t_end=3.0) -> Path:
+def fig15(study, keys, store, path, fps=20.0, speed=0.5, t_end=3.0) -> Path:
     """Fig. 15: model and robot (study ``paper-fig15``; or ``paper-fig13-14``), from
-    the Python study's stored trajectory."""
-    keys = list(table.attrs.get("case_keys") or [])
+    the Python study's stored trajectory (its case among ``keys``)."""
+    keys = list(keys)
     frame = store.trajectory(keys[0]) if keys else None
     if frame is None:
         raise ValueError(f"study {study.name!r} has no stored trajectory to animate")
@@ -342,16 +401,18 @@ def fig15(study, table, store, path, fps=20.0, speed=0.5, t_end=3.0) -> Path:
 
 
 def render(
-    target: str, study, table, store, out_dir=OUT_DIR, fps=20.0, speed=0.5, t_end=3.0
+    target: str, study, result, store, out_dir=OUT_DIR, fps=20.0, speed=0.5, t_end=3.0
 ) -> Path:
     """The GIF of ``target`` (one of :data:`FIGURES`, ``paper-fig7`` ..., or a study)
-    from ``study``'s table and stored trajectories, written to ``out_dir``."""
+    from ``study``'s result (:class:`lab.engine.table.StudyTable`) and stored
+    trajectories, written to ``out_dir``."""
     key = figure_key(target)
+    table = result.table
     path = Path(out_dir) / f"{Path(key or target).stem}.gif"
     if key == "fig7":
         return fig7(study, table, store, path, fps, speed, t_end)
     if key == "fig8":
         return fig8(study, table, store, path, fps, speed, t_end)
     if key in ("fig15", "fig13-14") or study.kind == "python":
-        return fig15(study, table, store, path, fps, speed, t_end)
+        return fig15(study, result.case_keys, store, path, fps, speed, t_end)
     return animate_study(study, table, store, path, fps, speed, t_end)

@@ -96,11 +96,14 @@ def summary_text(full: pd.DataFrame, cover: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def write_atlas(spec, table, cover, stats, folder: Path) -> Path:
-    """Write the atlas study's folder."""
+def write_atlas(spec, result, folder: Path, stats, store=None, latex=None) -> Path:
+    """Write the atlas study's folder from its ``result`` (a
+    :class:`lab.engine.table.StudyTable` whose ``extra`` holds the ``coverage``); the
+    store and ``latex`` are the other writers' and unused here."""
     from lab.analysis.kernel import ray_angles
     from lab.core.models import make_model
 
+    table, cover = result.table, result.extra["coverage"]
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     model = make_model(spec.model["builder"], spec.model["params"])

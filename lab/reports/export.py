@@ -27,8 +27,9 @@ import pandas as pd
 from lab.analysis.robustness import ranking
 from lab.core.paper import ROOT
 from lab.engine.cases import package_versions
-from lab.engine.table import TIMING_COLUMNS
+from lab.engine.table import TIMING_COLUMNS, StudyTable
 from lab.reports import atomic, plots
+from lab.reports.plots import slug
 
 MANIFEST_PACKAGES = (
     "balance-lab",
@@ -69,10 +70,11 @@ def _fmt(v):
     return v
 
 
-def to_markdown(table: pd.DataFrame) -> str:
+def to_markdown(table: pd.DataFrame, notes: list[str] = ()) -> str:
+    """``table`` in Markdown (numbers to 6 significant digits, NaN empty), ``notes``
+    below it."""
     shown = table.map(_fmt)
     text = shown.to_markdown(index=False, disable_numparse=True)
-    notes = table.attrs.get("notes") or []
     if notes:
         text += "\n\n" + "\n".join(f"Note: {n}" for n in notes)
     return text + "\n"
@@ -94,25 +96,31 @@ def to_latex(table: pd.DataFrame) -> str:
     )
 
 
-def write_study(study, table: pd.DataFrame, folder: Path, stats, store, latex=None) -> Path:
-    """Write the table, its notes, the manifest, trajectories and plots of ``study``."""
+def write_study(
+    study, result: StudyTable, folder: Path, stats, store, latex: bool | None = None
+) -> Path:
+    """Write the table, its notes, the manifest, trajectories and plots of ``study``
+    (a TOML or a Python study) from its ``result``; a plot that could not be drawn is
+    named in the notes of ``table.md`` and the manifest."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     atomic.remove_stale(folder)  # temporary files of a writer killed mid-write
+    table = result.table
     with atomic.replacing(folder / "table.csv") as tmp:
         table.to_csv(tmp, index=False)
     files = ["table.csv"]
     if study.output.trajectories:
-        files += write_trajectories(table, folder / "trajectories", store)
+        files += write_trajectories(result, folder / "trajectories", store)
     if "ranking" in study.output.plots:
         rank = ranking(table)
         with atomic.replacing(folder / "ranking.csv") as tmp:
             rank.to_csv(tmp, index=False)
         atomic.write_text(folder / "ranking.md", to_markdown(rank) + "\n")
         files += ["ranking.csv", "ranking.md"]
-    files += [p.name for p in plots.make_plots(study, table, store, folder)]
-    # After the plots, so that a plot's failure note reaches the Markdown.
-    atomic.write_text(folder / "table.md", to_markdown(table))
+    drawn, failed = plots.make_plots(study, result, store, folder)
+    files += [p.name for p in drawn]
+    notes = [*result.notes, *failed]
+    atomic.write_text(folder / "table.md", to_markdown(table, notes))
     files.append("table.md")
     if study.output.latex if latex is None else latex:
         atomic.write_text(folder / "table.tex", to_latex(table))
@@ -141,55 +149,55 @@ def write_study(study, table: pd.DataFrame, folder: Path, stats, store, latex=No
         "rows": len(table),
         "columns": list(table.columns),
         "timing_columns": [c for c in TIMING_COLUMNS if c in table],
-        "notes": list(table.attrs.get("notes") or []),
+        "notes": notes,
         "files": files,
     }
-    if "case_key" not in table:  # a Python study: its one case, not in the table
-        manifest["cases"] = plots.case_keys(table)
+    if result.kind == "python":  # its one case is not in a column: name it here
+        manifest["cases"] = list(result.case_keys)
     atomic.write_text(folder / "manifest.json", json.dumps(manifest, indent=2, default=str) + "\n")
     return folder
 
 
-def _slug(*parts) -> str:
-    text = "_".join(str(p) for p in parts)
-    return "".join(ch if ch.isalnum() or ch in "-.=" else "_" for ch in text)
+def trajectory_name(result: StudyTable, row) -> str:
+    """The file stem of a row's trajectory: controller, variant and impulse, or (a
+    Python study's one row) the study."""
+    if result.kind == "python":
+        return slug(row["study"])
+    return slug(row["controller"], row["variant"], f"{row['impulse_Ns']:g}Ns")
 
 
-def write_trajectories(table: pd.DataFrame, folder: Path, store) -> list[str]:
-    """One CSV per trial that kept its time series (a Python study's one row:
-    ``<study>.csv``)."""
-    out = []
-    if "case_key" not in table:
-        for key in plots.case_keys(table):
-            frame = store.trajectory(key)
-            if frame is None:
-                continue
-            folder.mkdir(parents=True, exist_ok=True)
-            name = _slug(table.attrs.get("study", "trajectory")) + ".csv"
-            atomic.write_csv(folder / name, frame, index=False)
-            out.append(f"trajectories/{name}")
-        return out
-    for _, row in table.iterrows():
-        key = row.get("case_key")
-        if not key:
-            continue
-        frame = store.trajectory(key)
+def write_trajectories(result: StudyTable, folder: Path, store) -> list[str]:
+    """One CSV per row whose case kept its time series (named by
+    :func:`trajectory_name`)."""
+    table, out = result.table, []
+    if "case_key" in table:
+        keys = list(table["case_key"])
+    else:  # one row, its case named by the result
+        keys = list(result.case_keys[: len(table)])
+    for (_, row), key in zip(table.iterrows(), keys):
+        frame = store.trajectory(key) if key else None
         if frame is None:
             continue
         folder.mkdir(parents=True, exist_ok=True)
-        name = _slug(row["controller"], row["variant"], f"{row['impulse_Ns']:g}Ns") + ".csv"
+        name = trajectory_name(result, row) + ".csv"
         atomic.write_csv(folder / name, frame, index=False)
         out.append(f"trajectories/{name}")
     return out
 
 
-def summary(table: pd.DataFrame, max_rows: int = 12) -> pd.DataFrame:
-    """A short view of a study table for the terminal (a Python study's one row:
-    one line per quantity)."""
-    if "controller" not in table:
-        shown = table.drop(columns=[c for c in ("study",) if c in table]).T.reset_index()
-        return shown.set_axis(["quantity", "value"], axis=1)
-    if "max_impulse_Ns" in table:
+def summary(result: StudyTable, max_rows: int = 12) -> pd.DataFrame:
+    """A short view of a study's result for the terminal: a search's numbers, a short
+    grid's rows or a long one's counts per controller, a Python study's one row as one
+    line per quantity, an atlas's coverage."""
+    table = result.table
+    if result.kind == "atlas":
+        return result.extra["coverage"]
+    if result.kind == "python":
+        shown = table.drop(columns=[c for c in ("study",) if c in table])
+        if len(shown) > 1:  # a study of several cases: its rows
+            return shown.head(max_rows)
+        return shown.T.reset_index().set_axis(["quantity", "value"], axis=1)
+    if result.kind == "search":
         cols = [
             "controller",
             "variant",

@@ -55,8 +55,48 @@ def _label(row) -> str:
     return f"{row['controller']}\n" + str(row["variant"]).replace(",", "\n")
 
 
+# the colour of each world of a [[world]] study: (engine, criterion) -> colour
+WORLD_COLORS = {("lab", "rule"): "#4c72b0", ("mujoco", "rule"): "#dd8452",
+                ("mujoco", "physics"): "#55a868"}  # fmt: skip
+
+
+def plot_world_bars(table: pd.DataFrame, path: Path, title: str = "") -> Path:
+    """Fig. 6 in several worlds: per controller one bar per (engine, criterion), the
+    MuJoCo-physics bar hatched where its trials recovered on a rolled foot (its
+    ``first_foot_roll_Ns`` lies below its ``max_impulse_Ns``)."""
+    worlds = list(dict.fromkeys(zip(table["engine"], table["criterion"])))
+    base = table["variant"].map(lambda v: str(v).rsplit(", ", 1)[0] if ", " in str(v) else "")
+    groups = list(dict.fromkeys(zip(table["controller"], base)))
+    width = 0.8 / len(worlds)
+    fig, ax = plt.subplots(figsize=(max(5.5, 1.6 * len(groups) + 2), 4.4))
+    for j, (engine, criterion) in enumerate(worlds):
+        for i, (name, b) in enumerate(groups):
+            mask = (table["controller"] == name) & (base == b) & (table["engine"] == engine)
+            row = table[mask & (table["criterion"] == criterion)]
+            if row.empty:
+                continue
+            v = float(row["max_impulse_Ns"].iloc[0])
+            roll = float(row["first_foot_roll_Ns"].iloc[0]) if "first_foot_roll_Ns" in row else 0.0
+            x = i - 0.4 + width * (j + 0.5)
+            ax.bar(x, v, width=0.9 * width, color=WORLD_COLORS.get((engine, criterion), f"C{j}"),
+                   hatch="//" if 0.0 < roll <= v else None,
+                   label=f"{engine}, {criterion}" if i == 0 else None)  # fmt: skip
+            if math.isfinite(v):
+                ax.text(x, v + 0.3, f"{v:.1f}", ha="center", va="bottom", fontsize=7)
+    ax.set_xticks(range(len(groups)), [n if not b else f"{n}\n{b}" for n, b in groups], fontsize=8)
+    ax.set_ylabel("largest survivable impulse [N s]")
+    ax.set_title(title or "Maximum push in each world", fontsize=10)
+    ax.legend(fontsize=8, loc="upper left", title="hatched: recovered on a rolled foot",
+              title_fontsize=7)  # fmt: skip
+    top = np.nanmax(np.concatenate([table["max_impulse_Ns"].to_numpy(float), [1.0]]))
+    ax.set_ylim(0, 1.3 * top)
+    return save(fig, path)
+
+
 def plot_bars(table: pd.DataFrame, path: Path, title: str = "") -> Path:
-    """Fig. 6 look-alike."""
+    """Fig. 6 look-alike (:func:`plot_world_bars` for a study of several worlds)."""
+    if "criterion" in table:
+        return plot_world_bars(table, path, title)
     fig, ax = plt.subplots(figsize=(max(5.0, 1.5 * len(table) + 2), 4.4))
     x = np.arange(len(table))
     ours = table["max_impulse_Ns"].to_numpy(dtype=float)
@@ -192,24 +232,27 @@ def plot_sweep(table: pd.DataFrame, path: Path, title: str, foot=(-0.1, 0.1)) ->
     return save(fig, path)
 
 
-def _slug(*parts) -> str:
+def slug(*parts) -> str:
+    """``parts`` joined by ``_`` as a file name: letters, digits and ``-.=`` kept,
+    anything else ``_``."""
     text = "_".join(str(p) for p in parts)
     return "".join(ch if ch.isalnum() or ch in "-.=" else "_" for ch in text)
 
 
-def make_plots(study, table: pd.DataFrame, store, folder: Path) -> list[Path]:
-    """The plots ``study.output.plots`` asks for, written into ``folder``.  A plot
-    that fails is skipped with a warning (and the table's notes say so): the table
-    and the store are the results, a plot only shows them."""
-    out = []
+def make_plots(study, result, store, folder: Path) -> tuple[list[Path], list[str]]:
+    """The plots ``study.output.plots`` asks for, drawn from ``result`` (a
+    :class:`lab.engine.table.StudyTable`) into ``folder``: ``(paths drawn, what could
+    not be drawn)``.  A plot that fails is skipped with a warning and named in the
+    second list: the table and the store are the results, a plot only shows them."""
+    out, failed = [], []
     for kind in study.output.plots:
         try:
-            out += _plots_of_kind(kind, study, table, store, Path(folder))
+            out += _plots_of_kind(kind, study, result, store, Path(folder))
         except Exception as err:  # noqa: BLE001
             msg = f"plot {kind!r} failed: {type(err).__name__}: {err}"
             warnings.warn(msg, stacklevel=2)
-            table.attrs.setdefault("notes", []).append(msg)
-    return out
+            failed.append(msg)
+    return out, failed
 
 
 TRACKING_POINTS = ("hip_x", "hip_z", "head_x", "head_z")  # the operating points, Eq. (11)
@@ -255,24 +298,21 @@ def plot_tracking(frame: pd.DataFrame, path: Path, title: str, foot=(-0.1, 0.1))
         plt.close(fig)
 
 
-def case_keys(table: pd.DataFrame) -> list[str]:
-    """The stored cases behind a table's rows: its ``case_key`` column, or (a Python
-    study's one-row table, whose columns are its summary) ``attrs["case_keys"]``."""
-    if "case_key" in table:
-        return [k for k in table["case_key"] if k]
-    return list(table.attrs.get("case_keys") or [])
-
-
-def _plots_of_kind(kind, study, table, store, folder) -> list[Path]:
-    foot = tuple(dict(study.failure)["foot_m"])
+def _plots_of_kind(kind, study, result, store, folder) -> list[Path]:
+    table = result.table
+    foot = dict(study.failure)["foot_m"]
     out = []
     if kind == "tracking":
-        for key in case_keys(table):
+        for key in result.case_keys:
             frame = store.trajectory(key)
             if frame is not None:
                 out.append(plot_tracking(frame, folder / f"{study.name}.png", study.title, foot))
     elif kind == "bars":
         out.append(plot_bars(table, folder / "max_impulse.png", study.title))
+    elif kind == "robot_bars":  # humanoid-fig6: the robot beside its template
+        from lab.reports.robot_anim import fig6_bars
+
+        out.append(fig6_bars(table, folder / "max_impulse.png"))
     elif kind == "sweep":
         out.append(plot_sweep(table, folder / "sweep.png", study.title, foot))
     elif kind == "response":
@@ -280,7 +320,7 @@ def _plots_of_kind(kind, study, table, store, folder) -> list[Path]:
             frame = store.trajectory(row["case_key"]) if row["case_key"] else None
             if frame is None:
                 continue
-            name = _slug("response", row["controller"], row["variant"], f"{row['impulse_Ns']:g}Ns")
+            name = slug("response", row["controller"], row["variant"], f"{row['impulse_Ns']:g}Ns")
             outcome = "recovered" if _survived(row["survived"]) else f"failed: {row['failure']}"
             title = f"{row['controller']} ({row['variant']}): {push_label(row)}, {outcome}"
             out.append(plot_response(frame, folder / f"{name}.png", title, foot))
@@ -315,7 +355,7 @@ def _plots_of_kind(kind, study, table, store, folder) -> list[Path]:
 
 
 def _push_maps(study, table: pd.DataFrame, folder: Path) -> list[Path]:
-    """One push map (:func:`lab.analysis.robustness.plot_push_map`) per push point, direction
+    """One push map (:func:`plot_push_map`) per push point, direction
     and imperfection; backward pushes are drawn with |force|."""
     from lab.core import models
 
@@ -332,7 +372,7 @@ def _push_maps(study, table: pd.DataFrame, folder: Path) -> list[Path]:
         where = f"push on link {link} at {at:g} of its length, {side}"
         if len(key) > 3:
             where += f", {key[3]}"
-        name = _slug(
+        name = slug(
             "push_map", f"link{link}", f"at{at:g}", "fwd" if sign > 0 else "back", *key[3:]
         )
         out.append(plot_push_map(g, folder / f"{name}.png", model, f"{study.name}: {where}"))

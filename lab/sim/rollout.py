@@ -13,161 +13,15 @@ Compiled rollouts are cached per controller, so a sweep compiles each once.
 
 from __future__ import annotations
 
-import atexit
-import contextlib
-import ctypes
-import functools
-import gc
-import hashlib
-import multiprocessing
-import multiprocessing.util
-import os
-import shlex
-import shutil
-import subprocess
-import tempfile
 import weakref
 
 import casadi as ca
-import numpy as np
+
+from lab.core.integrators import rk4
+from lab.core.jit import JIT_DIR as _JIT_DIR  # noqa: F401  (kept importable from here)
+from lab.core.jit import Buffered, compile_function, forget_at_exit, jit_enabled  # noqa: F401
 
 _CACHE: weakref.WeakKeyDictionary[object, dict] = weakref.WeakKeyDictionary()
-
-# The compiled libraries (:func:`compile_function`) and CasADi's own temporary files
-# (its work directory, the current one by default) go to one folder per process
-# tree: a process that imports this module makes one, and the workers it forks
-# inherit it and share its cache.  The process that made it removes it at exit; a
-# worker of a multiprocessing pool that made its own (forked before this module was
-# imported) removes its own when the pool ends it (workers skip ``atexit``).
-_JIT_DIR = tempfile.mkdtemp(prefix="balance-lab-jit-")
-_JIT_PID = os.getpid()
-ca.GlobalOptions.setTempWorkDir(_JIT_DIR + os.sep)
-
-
-def _remove_jit_dir() -> None:
-    if os.getpid() != _JIT_PID:  # a forked worker: the folder is its parent's
-        return
-    _CACHE.clear()
-    _PAIRS.clear()
-    gc.collect()
-    shutil.rmtree(_JIT_DIR, ignore_errors=True)
-
-
-atexit.register(_remove_jit_dir)
-if multiprocessing.parent_process() is not None:
-    multiprocessing.util.Finalize(None, _remove_jit_dir, exitpriority=0)
-
-
-@functools.cache
-def jit_enabled() -> bool:
-    """Compile rollouts to C with CasADi's JIT?  ``BALANCE_LAB_JIT=0`` turns it off;
-    by default it is on wherever a C compiler (``$CC`` or ``gcc``) is found.  JIT and
-    CasADi's virtual machine give the same numbers; the JIT is about 5x faster."""
-    flag = os.environ.get("BALANCE_LAB_JIT", "auto").lower()
-    if flag in ("0", "false", "no", "off"):
-        return False
-    return shutil.which(os.environ.get("CC", "gcc")) is not None
-
-
-def compile_function(
-    name, inputs, outputs, in_names, out_names, optimize: str = "-O1", differentiable=False
-) -> ca.Function:
-    """A Function with common subexpressions shared (4x fewer instructions for the
-    CoP regulator's step) and, where available, compiled to C with the C compiler's
-    ``optimize`` flag: ``-O1`` by default (a quarter less compile time than ``-O2`` and
-    the same run time within 15 %; gcc without ``-ffast-math`` gives the same numbers
-    bit for bit at every level), ``"-O0"`` where compiling would take longer than it
-    saves (the bound's large derivative functions).
-
-    The compiled library is cached in this process's JIT folder under a hash of its C
-    source, the compiler and the flag, and a process that finds it there loads it
-    instead of compiling again.  The workers of a process pool inherit the folder of
-    the process that forked them, so a run compiles each function once, not once per
-    worker (0.1 to 0.5 s each: gcc is most of a controller's first trial).  A library
-    loaded so has no derivatives; a ``differentiable`` Function (an NLP's rows, which
-    CasADi differentiates) is compiled by CasADi's own JIT instead, uncached.  Call the
-    result, or use it inside an uncompiled Function; to compile a Function built of
-    pieces, build it of the uncompiled pieces (their code is generated with it)."""
-    opts = {"cse": True}
-    if jit_enabled() and differentiable:
-        opts.update(jit=True, compiler="shell", jit_options={"flags": [optimize], "verbose": False})
-    f = ca.Function(name, inputs, outputs, in_names, out_names, opts)
-    return _compiled(f, optimize) if jit_enabled() and not differentiable else f
-
-
-def _compiled(f: ca.Function, optimize: str) -> ca.Function:
-    """``f`` compiled (the same code CasADi's own JIT generates, so the same numbers
-    bit for bit), from the JIT folder's cache where it is already there."""
-    gen = ca.CodeGenerator(f.name(), {"with_header": False})
-    gen.add(f)
-    source = gen.dump()
-    cc = os.environ.get("CC", "gcc")
-    digest = hashlib.sha256("\0".join([source, cc, optimize]).encode()).hexdigest()[:24]
-    lib = os.path.join(_JIT_DIR, f"{f.name()}-{digest}.so")
-    if not os.path.exists(lib):
-        fd, c_file = tempfile.mkstemp(suffix=".c", dir=_JIT_DIR)
-        tmp = c_file[:-2] + ".so"
-        try:
-            with os.fdopen(fd, "w") as out:
-                out.write(source)
-            cmd = [*shlex.split(cc), "-fPIC", "-shared", optimize, c_file, "-o", tmp]
-            done = subprocess.run(cmd, capture_output=True, text=True, check=False)
-            if done.returncode != 0:
-                raise RuntimeError(f"compiling {f.name()} failed ({' '.join(cmd)}): {done.stderr}")
-            os.replace(tmp, lib)  # atomic: another process sees the whole library or none
-        finally:
-            for leftover in (c_file, tmp):
-                with contextlib.suppress(OSError):
-                    os.remove(leftover)
-    try:  # every symbol resolved now: a missing one is an error here, not a crash later
-        ctypes.CDLL(lib, mode=os.RTLD_NOW | os.RTLD_LOCAL)
-    except OSError as err:
-        raise RuntimeError(
-            f"the compiled {f.name()} does not load ({err}): a Function that calls a "
-            "compiled library cannot be compiled itself; build it from the uncompiled "
-            "pieces and compile it whole"
-        ) from None
-    return ca.external(f.name(), lib)
-
-
-class Buffered:
-    """A CasADi Function evaluated in place (``casadi.FunctionBuffer``): each input and
-    output is a numpy array of its nonzeros (column-major), bound once, so a call
-    converts and allocates nothing.  ``args`` may pass arrays to bind instead of new
-    ones (another Buffered's outputs: the QP reads the QP data where they are
-    written).  Every input and output is bound: CasADi's HPIPM interface crashes on an
-    unbound one.  ``rebind``: bind the pointers anew before every call (a conic clears
-    its result pointers while it evaluates: bound once, HPIPM's step was written on
-    the first call only).  A failing evaluation raises ``RuntimeError`` as a call
-    does."""
-
-    def __init__(self, fn: ca.Function, args: dict | None = None, rebind: bool = False):
-        self.fn = fn
-        self._buf, self._eval = fn.buffer()
-        args = args or {}
-        self.args = [args[i] if i in args else np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
-        self.res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
-        for i, a in enumerate(self.args):
-            if a.dtype != np.float64 or not a.flags.c_contiguous or a.size != fn.nnz_in(i):
-                raise ValueError(f"input {i} of {fn.name()}: {fn.nnz_in(i)} contiguous doubles")
-        self._views = [memoryview(a) for a in self.args], [memoryview(r) for r in self.res]
-        self._rebind = bool(rebind)
-        self._bind()
-
-    def _bind(self) -> None:
-        set_arg, set_res = self._buf.set_arg, self._buf.set_res
-        for i, v in enumerate(self._views[0]):
-            set_arg(i, v)
-        for i, v in enumerate(self._views[1]):
-            set_res(i, v)
-
-    def __call__(self) -> None:
-        if self._rebind:
-            self._bind()
-        self._eval()
-
-    def stats(self) -> dict:
-        return self._buf.stats()
 
 
 class _Pair:
@@ -175,6 +29,8 @@ class _Pair:
 
 
 _PAIRS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+forget_at_exit(_CACHE)  # the compiled rollouts go before the JIT folder does
+forget_at_exit(_PAIRS)
 
 
 def owner(controller, plant):
@@ -216,14 +72,6 @@ def _symbols(model, n_ch, nz):
     )
 
 
-def _rk4(f, x, dt):
-    k1 = f(x)
-    k2 = f(x + 0.5 * dt * k1)
-    k3 = f(x + 0.5 * dt * k2)
-    k4 = f(x + dt * k3)
-    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-
-
 def _step_expr(model, s, dt, torque_and_zdot):
     """One RK4 step of [q; v; z] after the step's impulse, and the step's monitor
     [cop, f_normal, f_tangent] at its start (after the impulse, with its force)."""
@@ -243,7 +91,7 @@ def _step_expr(model, s, dt, torque_and_zdot):
 
     tau0, _ = torque_and_zdot(x)
     cop, fn, ft, _ = _outputs_expr(model, dict(s, x=x), tau0)
-    return _rk4(f, x, dt), ca.vertcat(cop, fn, ft)
+    return rk4(f, x, dt), ca.vertcat(cop, fn, ft)
 
 
 def _outputs_expr(model, s, tau):

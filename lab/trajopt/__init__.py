@@ -1,3 +1,5 @@
-"""Trajectory optimisation shared by the recoverability bound and the planners: the spline
-transcription (public names) and the recovery planner.
+"""Trajectory optimisation: the spline transcription shared by the recoverability bound
+and the recovery planner (``transcription``, ``derivatives``, ``planner``) and the
+multiple-shooting transcription of the real-time MPC with its QP (``shooting``,
+``shooting_qp``).
 """

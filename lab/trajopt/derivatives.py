@@ -10,37 +10,32 @@ is one small block per point and the Lagrangian's Hessian a sum of blocks::
 with ``E_k`` selecting ``w_k``.  :func:`point_derivatives` writes ``g``, ``J_i`` and the
 upper triangle of the Hessian block of one point as SX functions of ``(w_k, lam_i, s)``,
 compiled once per program; :func:`scatter` and :func:`assemble` place the mapped blocks
-into the global sparse matrices (the bound's ``_Problem`` builds IPOPT's ``jac_g`` and
-``hess_lag`` from them).  CasADi's own MX derivatives of the mapped rows give the same
-matrices about 20 times slower (one forward-over-reverse sweep of the whole grid per
-colour of the Hessian).  Like :mod:`lab.core.models`, a builder: symbols are made here.
+into the global sparse matrices (:class:`lab.analysis.recovery.RecoveryNLP` builds
+IPOPT's ``jac_g`` and ``hess_lag`` from them); CasADi's own MX derivatives of the
+mapped rows give the same matrices, much slower (docs/atlas.md, Speed).  Like
+:mod:`lab.core.models`, a builder: symbols are made here.
 """
 
 from __future__ import annotations
-
-import atexit
 
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from lab.sim.rollout import compile_function
+from lab.core.jit import compile_function, forget_at_exit
 from lab.trajopt.transcription import poly
 
 _CACHE: dict = {}  # the compiled point functions of the last few programs
 _KEPT = 8
-# dropped at exit before lab.sim.rollout's own handler (registered earlier, so run
-# later) removes the JIT folder: CasADi deletes a compiled Function's files with it
-atexit.register(_CACHE.clear)
+forget_at_exit(_CACHE)  # dropped before the JIT folder is removed at exit
 
 
 def point_derivatives(path_fn, nf, degree, h, S) -> dict:
     """The rows ``g(w_k, s)`` of one constraint point at local time ``s`` of an
     interval with variables ``w_k``, their Jacobian and the upper triangle of
     ``d2(lam^T g)/dw_k^2`` (nonzeros as vectors, their patterns beside), compiled
-    (``-O0``: on the bound's grid ``-O1`` compiled an interval's functions in 7.7 s
-    against 1.8 s and saved 0.8 s of evaluation over a solve); cached by the functions
-    themselves."""
+    with ``-O0`` (``-O1`` costs more compile time than it saves over a solve, see
+    docs/performance.md); cached by the functions themselves."""
     wk, s, Sd = ca.SX.sym("w", (degree + 1) * nf), ca.SX.sym("s"), ca.DM(S)
     parts = [wk[i * nf : (i + 1) * nf] for i in range(degree + 1)]
     q, v, a = poly(parts[0], parts[1], parts[2:], h, s)
