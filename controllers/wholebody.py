@@ -1,0 +1,337 @@
+"""Whole-body control: any template controller of the double pendulum drives a humanoid
+(Section V's model tracking, generalised as in the force-control work that followed).
+
+Each period (1 kHz by default) the controller
+
+1. measures the template state on the robot (:meth:`WholeBody.template_state`): with
+   ``c_x`` the robot's CM ahead of the template's ankle and ``phi`` the torso's pitch
+   from its rest pitch, the fitted pendulum's ``q = (q0, q1)`` is the one with that CM
+   and that upper-link angle ``phi = q0 + q1``::
+
+       m c_x = K1 sin q0 + K2 sin phi,   K1 = L1 (m1 c1 + m2),   K2 = m2 c2 L2
+       q0' = (m c_x' - K2 cos(phi) phi') / (K1 cos q0),   q1' = phi' - q0'
+
+2. runs the template controller on it (a sampled one at its own period, the torque
+   held between samples; a continuous one compiled once, its state ``z`` advanced by
+   linearly implicit Euler steps of at most :data:`SUB_STEP_S`), and the template's
+   forward dynamics (Eq. 1) at that
+   torque give the desired CM acceleration ``x_cm'' = J_x a + Jdot_x v`` and the
+   desired torso pitch acceleration ``a0 + a1`` (the ankle and the hip strategy);
+3. solves the QP of :mod:`controllers.wholebody_qp` (floating-base equations of
+   motion, feet that do not accelerate, friction pyramids and unilateral corner forces,
+   torque limits), which also holds the CM's height and lateral place, the pelvis's
+   roll and yaw and the joints' rest posture with PD accelerations; and sends its
+   joint torques.
+
+``info``: ``solve_us`` (the whole call, measured with ``time.perf_counter``),
+``qp_status`` (0 solved; else the solver's code, and the last good torque is held),
+``qp_iter``, ``tmpl_tau0_Nm``, ``tmpl_tau1_Nm``, ``cm_xdd_des_mps2``, ``pitch_dd_des_radps2``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from controllers.base import Command, SampledController
+from controllers.registry import register
+from controllers.wholebody_qp import QP_SOLVERS, ContactQP, Targets, pitch_row
+from lab.sim.rollout import compile_function
+
+SUB_STEP_S = 5e-4  # [s] step of a continuous template's state (linearly implicit Euler)
+TORSO = "torso_2_link"  # the body whose pitch stands for the template's upper link
+PD_GAINS = {  # (stiffness [1/s^2], damping [1/s]) of the tasks the template leaves free
+    "cm_yz": (100.0, 20.0),
+    "pelvis": (100.0, 20.0),
+    "posture": (50.0, 14.0),
+}
+
+
+def compile_template(template_model, ctrl, period_s: float):
+    """A builder: the template controller's law and the template's forward dynamics as
+    one CasADi Function ``step(x, z) -> [tau; z_next; cm_xdd; pitch_dd]`` (continuous
+    controllers: ``z`` advanced over one period, ``x`` held, by linearly implicit Euler
+    steps of at most :data:`SUB_STEP_S` (copr's ``K_tau = 1e4 1/s`` is stiff); ``tau`` is
+    the law's torque at ``z_next``), or
+    ``acc(x, tau) -> [cm_xdd; pitch_dd]`` (sampled ones)."""
+    import casadi as ca
+
+    n = template_model.nq
+    fn = template_model.fn
+
+    def accelerations(x, tau):
+        q, v = x[:n], x[n:]
+        a = fn.forward_dynamics(q, v, tau, ca.DM.zeros(n))
+        _, _, Jx, _, dJx_v, _ = fn.com(q, v)
+        return ca.mtimes(Jx, a) + dJx_v, a[0] + a[1]
+
+    for sym in (ca.SX, ca.MX):  # SX where the law allows it (faster), else MX
+        try:
+            x = sym.sym("x", 2 * n)
+            if ctrl.kind == "continuous":
+                z = sym.sym("z", ctrl.nz)
+                zdot = ctrl.law(x, z).zdot
+                rate = ca.Function("rate", [x, z], [zdot, ca.jacobian(zdot, z)])
+                n_sub = max(1, math.ceil(period_s / SUB_STEP_S - 1e-9))
+                dt, zk = period_s / n_sub, z
+                for _ in range(n_sub):  # linearly implicit Euler: stiff K_tau stays stable
+                    f, J = rate(x, zk)
+                    zk = zk + ca.solve(ca.DM.eye(ctrl.nz) - dt * J, dt * f)
+                tau = ctrl.law(x, zk).tau
+                xdd, pdd = accelerations(x, tau)
+                out = ca.vertcat(tau, zk, xdd, pdd)  # one output: one conversion a call
+                return compile_function("template_step", [x, z], [out], ["x", "z"],
+                                        ["tau_z_next_cm_xdd_pitch_dd"])
+            tau = sym.sym("tau", n)
+            out = ca.vertcat(*accelerations(x, tau))
+            return compile_function("template_acc", [x, tau], [out], ["x", "tau"],
+                                    ["cm_xdd_pitch_dd"])
+        except (RuntimeError, NotImplementedError, TypeError):
+            if sym is ca.MX:
+                raise
+    raise AssertionError("unreachable")
+
+
+def _template_defaults(name: str, robot) -> dict:
+    """Parameters a registry controller gets on this robot unless given: its foot (the
+    soles' heel and toe about the template's ankle) and its hip-torque limit."""
+    import controllers
+
+    allowed = controllers.parameters(name)
+    out = {}
+    if "foot_m" in allowed:
+        out["foot_m"] = tuple(float(f) for f in robot.template_foot_m)
+    if "torque_limit_Nm" in allowed:
+        out["torque_limit_Nm"] = float(robot.numbers["hip_torque_limit_Nm"])
+    return out
+
+
+class WholeBody(SampledController):
+    """A template controller of the fitted double pendulum driving ``robot`` (a
+    :class:`lab.core.humanoid.Humanoid`) through one QP per period.
+
+    ``template``: a registry name (built by ``controllers.make`` on the fitted template
+    with ``template_params``, the robot's foot and hip limit by default) or a built
+    controller, which must control a two-link model.  ``foot_margin_m`` moves the
+    template's foot edges inwards; ``qp_solver`` is one of :data:`QP_SOLVERS`;
+    ``friction``, ``sole_inset_m``, ``qp_eps``, ``qp_max_iter``, ``arms_outside_qp`` and
+    ``weights`` go to :class:`controllers.wholebody_qp.ContactQP`.  After each call
+    ``last_solution`` holds the QP's :class:`controllers.wholebody_qp.Solution`.
+    """
+
+    kind = "sampled"
+
+    def __init__(self, robot, template="copr", template_params=None, qp_solver="osqp",
+                 period_s=1e-3, foot_margin_m=0.002, friction=0.7, sole_inset_m=0.0,
+                 qp_eps=1e-5, qp_max_iter=4000, arms_outside_qp=False, weights=None):
+        import controllers
+        from lab.core.humanoid import fit_template
+        from lab.core.models import build_model
+        from lab.core.params import check_positive, check_range
+
+        if not hasattr(robot, "mj"):
+            raise ValueError(f"robot = {robot!r} is not allowed: it must be a MuJoCo humanoid "
+                             "(lab.core.humanoid.talos())")
+        if qp_solver not in QP_SOLVERS:
+            raise ValueError(f"qp_solver = {qp_solver!r} is not allowed: choose one of "
+                             f"{', '.join(QP_SOLVERS)}")
+        self.period_s = check_range("period_s", period_s, 1e-4, 0.02)
+        check_positive("qp_eps", qp_eps)
+        check_range("qp_max_iter", qp_max_iter, 1, 10**6)
+        check_range("friction", friction, 0.05, 2.0)
+        self.model = robot
+        self.robot = robot
+        self.template_model = build_model(fit_template(robot))
+        if isinstance(template, str):
+            known = template in controllers.available()
+            params = _template_defaults(template, robot) if known else {}
+            if "foot_m" in params:
+                lo, hi = params["foot_m"]
+                check_range("foot_margin_m", foot_margin_m, 0.0, 0.5 * min(-lo, hi))
+                params["foot_m"] = (lo + foot_margin_m, hi - foot_margin_m)
+            params.update(template_params or {})
+            ctrl = controllers.make(template, self.template_model, **params)
+        else:
+            if template_params:
+                raise ValueError("template_params is not allowed with a built template "
+                                 "controller: give its parameters when building it")
+            ctrl = template
+        tm = getattr(ctrl, "model", None)
+        if getattr(tm, "nq", None) != 2 or getattr(tm, "nu", None) != 2 or \
+                getattr(ctrl, "kind", None) not in ("continuous", "sampled"):
+            raise ValueError(
+                f"template = {getattr(ctrl, 'name', template)!r} is not allowed: it controls "
+                f"{getattr(tm, 'name', tm)!r} with nq = {getattr(tm, 'nq', None)}, and a "
+                "whole-body template must control a double pendulum (nq = nu = 2)")
+        if ctrl.kind == "sampled":
+            check_range("template period_s", ctrl.period_s, self.period_s, 10.0)
+        self.template = ctrl
+        self.template_fn = compile_template(tm, ctrl, self.period_s)
+        self.qp = ContactQP(robot, solver=qp_solver, friction=friction,
+                            sole_inset_m=sole_inset_m, weights=weights, eps=qp_eps,
+                            max_iter=qp_max_iter, arms_outside=arms_outside_qp)
+        p = tm.params
+        l1, l2 = p.links
+        self._K1 = l1.length_m * (l1.mass_kg * l1.com_frac + l2.mass_kg)
+        self._K2 = l2.mass_kg * l2.com_frac * l2.length_m
+        self._mass = p.total_mass_kg
+        import mujoco
+
+        self._mujoco = mujoco
+        self.data = mujoco.MjData(robot.mj)
+        self._torso = robot.mj.body(TORSO).id
+        self._jp = np.zeros((3, robot.nv))
+        self._jr = np.zeros((3, robot.nv))
+        nb = robot.nv - robot.nu
+        self._q_rest = robot.rest_state[robot.nq - robot.nu : robot.nq].copy()
+        self._nb = nb
+        self.reset(robot.rest_state)
+
+    def default_trial(self):
+        """The robot standing at rest, on its own MuJoCo step (TIMESTEP_S: its light
+        joints need it), for 2 s (a generic trial; the studies choose their own)."""
+        from lab.core.humanoid import TIMESTEP_S
+
+        return {"x0": self.robot.rest_state.copy(), "dt": TIMESTEP_S, "t_final": 2.0}
+
+    # --- the template state ---------------------------------------------------------
+    def _kinematics(self, x) -> None:
+        mj, m, d = self._mujoco, self.robot.mj, self.data
+        d.qpos[:] = x[: m.nq]
+        d.qvel[:] = x[m.nq : m.nq + m.nv]
+        mj.mj_kinematics(m, d)
+        mj.mj_comPos(m, d)
+        mj.mj_crb(m, d)
+        mj.mj_comVel(m, d)
+        mj.mj_passive(m, d)
+        mj.mj_rne(m, d, 0, d.qfrc_bias)
+
+    def _cm(self):
+        """(CM position, CM velocity) of the robot in ``self.data`` [m, m/s]."""
+        m, d = self.robot.mj, self.data
+        mj = self._mujoco
+        mj.mj_jacSubtreeCom(m, d, self._jp, 1)
+        return d.subtree_com[1].copy(), self._jp @ d.qvel
+
+    def _pitch(self):
+        """(torso pitch from rest, its rate) [rad, rad/s]: ``phi = atan2(z_x, z_z)`` of
+        the torso's z axis, ``phi' = c . omega`` (:func:`controllers.wholebody_qp.pitch_row`)."""
+        d = self.data
+        z = d.xmat[self._torso].reshape(3, 3)[:, 2]
+        self._mujoco.mj_jacBody(self.robot.mj, d, self._jp, self._jr, self._torso)
+        rate = float(pitch_row(z) @ (self._jr @ d.qvel))
+        return math.atan2(z[0], z[2]) - self._pitch0, rate
+
+    def template_state(self, x) -> np.ndarray:
+        """The template's ``[q0, q1, v0, v1]`` measured on robot state ``x`` (see the
+        module docstring for the map)."""
+        self._kinematics(self._state(x))
+        return self._template_from_data()
+
+    def _state(self, x) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        if x.shape != (self.robot.nx,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"x of shape {x.shape} is not allowed: it must be {self.robot.nx} "
+                             "finite numbers, [qpos; qvel] of the robot")
+        return x
+
+    def _template_from_data(self) -> np.ndarray:
+        c, dc = self._cm()
+        phi, dphi = self._pitch()
+        self._c, self._dc = c, dc
+        s0 = (self._mass * (c[0] - self._ankle_x) - self._K2 * math.sin(phi)) / self._K1
+        q0 = math.asin(min(max(s0, -1.0), 1.0))
+        v0 = (self._mass * dc[0] - self._K2 * math.cos(phi) * dphi) / (self._K1 * math.cos(q0))
+        return np.array([q0, phi - q0, v0, dphi - v0])
+
+    # --- the protocol ---------------------------------------------------------------
+    def reset(self, x0) -> None:
+        """The template's ankle from the soles at ``x0`` (where the rest CM's ground
+        point sits relative to them), the CM's height and lateral place held from
+        ``x0``, the template controller reset on the template state at ``x0``."""
+        x0 = self._state(x0)
+        robot, d = self.robot, self.data
+        rest = robot.rest_state
+        self._pitch0 = 0.0
+        self._kinematics(rest)
+        feet_rest = np.mean([d.xpos[b] for b in self.qp.feet], axis=0)
+        self._pitch0 = self._pitch()[0]
+        cm_rest = self._cm()[0]
+        self._kinematics(x0)
+        feet = np.mean([d.xpos[b] for b in self.qp.feet], axis=0)
+        self._ankle_x = float(feet[0] + cm_rest[0] - feet_rest[0])
+        self._cm_ref = self._cm()[0]
+        xt = self._template_from_data()
+        self._u_safe = None
+        self.qp.reset()
+        self._reset_template(xt)
+        self.control(0.0, x0)  # the solver's warm start, and a torque to hold on failure
+        self._reset_template(xt)
+
+    def _reset_template(self, xt) -> None:
+        ctrl = self.template
+        self._next_sample = 0.0
+        self._tmpl_tau = np.zeros(2)
+        if ctrl.kind == "continuous":
+            self._z = np.asarray(ctrl.initial_state(xt), float).ravel()
+        else:
+            ctrl.reset(xt)
+            self._z = np.zeros(0)
+
+    def _template_targets(self, t: float, xt: np.ndarray) -> tuple[float, float]:
+        ctrl = self.template
+        if ctrl.kind == "continuous":
+            out = np.asarray(self.template_fn(xt, self._z)).ravel()
+            nz = len(self._z)
+            self._tmpl_tau, self._z = out[:2], out[2 : 2 + nz]
+            xdd, pdd = out[2 + nz], out[3 + nz]
+        else:
+            if t >= self._next_sample - 1e-12:
+                self._tmpl_tau = np.asarray(ctrl.control(t, xt).u, float).ravel()
+                self._next_sample = t + ctrl.period_s
+            xdd, pdd = np.asarray(self.template_fn(xt, self._tmpl_tau)).ravel()
+        return float(xdd), float(pdd)
+
+    def control(self, t, x) -> Command:
+        start = time.perf_counter()
+        x = self._state(x)
+        self._kinematics(x)
+        xt = self._template_from_data()
+        xdd, pdd = self._template_targets(float(t), xt)
+        d, nb = self.data, self._nb
+        kp, kd = PD_GAINS["cm_yz"]
+        cm_acc = -kp * (self._c - self._cm_ref) - kd * self._dc
+        cm_acc[0] = xdd
+        R = d.xmat[1].reshape(3, 3)
+        kp_p, kd_p = PD_GAINS["pelvis"]
+        # small-angle roll and yaw of the pelvis (world): from R's off-diagonal terms
+        err = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+        omega = R @ d.qvel[3:6]
+        pelvis_acc = -kp_p * err - kd_p * omega
+        kq, kv = PD_GAINS["posture"]
+        joint_acc = kq * (self._q_rest - d.qpos[self.robot.nq - self.robot.nu :]) - kv * d.qvel[nb:]
+        sol = self.qp.solve(d, Targets(cm_acc, pdd, pelvis_acc, joint_acc))
+        if sol.status == 0:
+            u = np.minimum(np.maximum(sol.tau, -self.qp.tau_max), self.qp.tau_max)
+            self._u_safe = u
+        elif self._u_safe is not None:
+            u = self._u_safe.copy()
+        else:  # nothing solved yet: the bias torques, clipped
+            u = np.clip(self.qp.h[nb:], -self.qp.tau_max, self.qp.tau_max)
+        info = {
+            "qp_status": float(sol.status),
+            "qp_iter": float(sol.iterations),
+            "tmpl_tau0_Nm": float(self._tmpl_tau[0]),
+            "tmpl_tau1_Nm": float(self._tmpl_tau[1]),
+            "cm_xdd_des_mps2": xdd,
+            "pitch_dd_des_radps2": pdd,
+        }
+        self.last_solution = sol
+        info["solve_us"] = (time.perf_counter() - start) * 1e6
+        return Command(u=u, info=info)
+
+
+# In the registry as "wholebody", meant for the robot "talos" (lab.core.models.ROBOTS).
+register("wholebody", default_model="talos")(WholeBody)
