@@ -38,7 +38,7 @@ import numpy as np
 from controllers.base import Command, SampledController
 from controllers.registry import register
 from controllers.wholebody_qp import QP_SOLVERS, ContactQP, Targets, pitch_row
-from lab.sim.rollout import compile_function
+from lab.core.jit import Buffered, compile_function
 
 SUB_STEP_S = 5e-4  # [s] step of a continuous template's state (linearly implicit Euler)
 TORSO = "torso_2_link"  # the body whose pitch stands for the template's upper link
@@ -169,6 +169,7 @@ class WholeBody(SampledController):
             check_range("template period_s", ctrl.period_s, self.period_s, 10.0)
         self.template = ctrl
         self.template_fn = compile_template(tm, ctrl, self.period_s)
+        self._template_call = Buffered(self.template_fn)  # evaluated in place
         self.qp = ContactQP(robot, solver=qp_solver, friction=friction,
                             sole_inset_m=sole_inset_m, weights=weights, eps=qp_eps,
                             max_iter=qp_max_iter, arms_outside=arms_outside_qp)
@@ -281,18 +282,21 @@ class WholeBody(SampledController):
             self._z = np.zeros(0)
 
     def _template_targets(self, t: float, xt: np.ndarray) -> tuple[float, float]:
-        ctrl = self.template
+        ctrl, call = self.template, self._template_call
+        x_in, second, out = call.args[0], call.args[1], call.res[0]
+        x_in[:] = xt
         if ctrl.kind == "continuous":
-            out = np.asarray(self.template_fn(xt, self._z)).ravel()
             nz = len(self._z)
-            self._tmpl_tau, self._z = out[:2], out[2 : 2 + nz]
-            xdd, pdd = out[2 + nz], out[3 + nz]
-        else:
-            if t >= self._next_sample - 1e-12:
-                self._tmpl_tau = np.asarray(ctrl.control(t, xt).u, float).ravel()
-                self._next_sample = t + ctrl.period_s
-            xdd, pdd = np.asarray(self.template_fn(xt, self._tmpl_tau)).ravel()
-        return float(xdd), float(pdd)
+            second[:] = self._z
+            call()
+            self._tmpl_tau, self._z = out[:2].copy(), out[2 : 2 + nz].copy()
+            return float(out[2 + nz]), float(out[3 + nz])
+        if t >= self._next_sample - 1e-12:
+            self._tmpl_tau = np.asarray(ctrl.control(t, xt).u, float).ravel()
+            self._next_sample = t + ctrl.period_s
+        second[:] = self._tmpl_tau
+        call()
+        return float(out[0]), float(out[1])
 
     def control(self, t, x) -> Command:
         start = time.perf_counter()

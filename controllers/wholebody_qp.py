@@ -14,9 +14,10 @@ The objective is a weighted sum of squared task errors (see :class:`Targets`): t
 acceleration written through the contact forces (``m cdd = sum f + m g``, exact, no
 Jacobian drift), the torso's pitch acceleration, the pelvis's roll and yaw
 acceleration, the joints' posture accelerations, and small regularisers.  MuJoCo
-writes ``M`` and the Jacobians into one preallocated buffer whose entries a fixed
-index gathers into the constraint matrix's fixed sparsity pattern (structural: from
-the kinematic tree), so the solver keeps its symbolic factorisation and is
+writes ``M`` and the feet's and torso's Jacobians; one compiled Function
+(:mod:`controllers.wholebody_data`) writes every entry of ``P``, ``q``, ``A``, ``l``,
+``u`` in place, in the fixed sparsity pattern of the constraint matrix (structural:
+from the kinematic tree), so the solver keeps its symbolic factorisation and is
 warm-started from the last sample.  After the solve the six base accelerations are
 recomputed from the base rows, so the returned ``(qdd, tau, f)`` satisfy all ``nv``
 equations of motion to round-off, whatever the solver's tolerance.
@@ -27,12 +28,19 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg.lapack import dgesv as _gesv
+
+from controllers.wholebody_data import bind, qp_data_function
 
 QP_SOLVERS = ("osqp", "clarabel")
 INF = 1e30  # OSQP's infinity: a bound at or beyond it is no bound
-OSQP_SETTINGS = {  # warm-started from the last sample, no polishing (the base rows are redone)
+# Warm-started from the last sample, no polishing (the base rows are redone), no Ruiz
+# scaling (with it every matrix update re-scales the data before the refactorisation),
+# and the step size adapted every 25 iterations, not by OSQP's timing rule, which
+# refactorised mid-solve; docs/controllers/wholebody.md has the times of each.
+OSQP_SETTINGS = {
     "verbose": False, "warm_starting": True, "polishing": False, "check_termination": 5,
-    "rho": 0.1,
+    "rho": 0.1, "scaling": 0, "adaptive_rho_interval": 25,
 }
 
 
@@ -178,9 +186,9 @@ class ContactQP:
             r += 5
         A_mask[self.r_fric :] |= self.A[self.r_fric :] != 0
         self.A_idx = _csc_order(A_mask)
-        # Every entry of A in CSC order comes from one place of one flat buffer that
-        # MuJoCo writes into: [M (nv^2); corner Jacobians (nc 3 nv); the feet's
-        # (6 nv each); the constant friction rows]; Ax = sign * buf[src].
+        # Every entry of A in CSC order comes from one place of one flat vector
+        # [M (nv^2); corner Jacobians (nc 3 nv); the feet's (6 nv each); the constant
+        # friction rows]: Ax = sign * buf[src] (controllers.wholebody_data).
         nfeet = len(self.feet)
         o_J = m.nv * m.nv
         o_F = o_J + 3 * nc * m.nv
@@ -199,9 +207,7 @@ class ContactQP:
             else:
                 src[i] = o_C + len(const)
                 const.append(self.A[r, c])
-        self._buf = np.zeros(o_C + len(const))
-        self._buf[o_C:] = const
-        self._src, self._sign = src, sign
+        self._src, self._sign, self._const = src, sign, np.array(const)
 
         # --- the cost: constant part, and the pattern of the part that moves --------
         P = np.zeros((n, n))
@@ -209,26 +215,39 @@ class ContactQP:
         P[self.joint_cols, self.joint_cols] += w["posture"]
         self.G = np.tile(np.eye(3), (1, nc)) / self.mass  # sum of the corner forces / mass
         P[nq:, nq:] = w["cm"] * self.G.T @ self.G + w["reg_force"] * np.eye(nf)
-        self.P_const = P
         P_mask = P != 0
         P_mask[np.ix_(self.torso_cols, self.torso_cols)] = True
         P_mask[3:6, 3:6] = True
-        self.P = P.copy()
         self.P_idx = _csc_order(np.triu(P_mask))
+        # P's upper triangle in CSC order is the constant part plus two moving blocks,
+        # each added at fixed places: the pitch task's (torso columns) and the pelvis's
+        # (base rotation, 3:6); `_pitch_at`/`_pelvis_at` index the block's flattened
+        # outer product, `_pitch_to`/`_pelvis_to` the entries of Px they add to.
+        self.Px_const = P[self.P_idx[0], self.P_idx[1]]
+        self.Px = np.zeros_like(self.Px_const)
+        place = {(r, c): k for k, (r, c) in enumerate(zip(self.P_idx[0], self.P_idx[1]))}
+        tc, nt = self.torso_cols, len(self.torso_cols)
+        at = [(a, b) for a in range(nt) for b in range(nt) if tc[a] <= tc[b]]
+        self._pitch_at = np.array([a * nt + b for a, b in at])
+        self._pitch_to = np.array([place[tc[a], tc[b]] for a, b in at])
+        at = [(a, b) for a in range(3) for b in range(3) if a <= b]
+        self._pelvis_at = np.array([a * 3 + b for a, b in at])
+        self._pelvis_to = np.array([place[3 + a, 3 + b] for a, b in at])
         self.q = np.zeros(n)
+        self.Ax = np.zeros(len(self._src))
 
-        # --- buffers filled by MuJoCo ---------------------------------------------
-        self.M = self._buf[:o_J].reshape(m.nv, m.nv)
-        self.Jc = self._buf[o_J:o_F].reshape(nc, 3, m.nv)  # each corner's point Jacobian
-        self.JF = self._buf[o_F:o_C].reshape(nfeet, 6, m.nv)  # each foot's [Jp; Jr]
-        self.jp, self.jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        self.jpd, self.jrd = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        self.JD = np.zeros((6, m.nv))  # a foot's [Jp'; Jr']
+        # --- written by MuJoCo (inputs of the data Function) and by it (outputs) -----
+        self.M = np.zeros((m.nv, m.nv))
+        self.JF = np.zeros((nfeet, 6, m.nv))  # each foot's [Jp; Jr]
+        self.JD = np.zeros((nfeet, 6, m.nv))  # each foot's [Jp'; Jr']
+        self.jr, self.jrd = np.zeros((3, m.nv)), np.zeros((3, m.nv))  # the torso's
+        self.targets = np.zeros(7 + self.nu)  # [cm_acc; pitch_acc; pelvis_acc; joint_acc]
+        self.Jc = np.zeros((nc, 3, m.nv))  # each corner's point Jacobian
         self.corners = np.zeros((nc, 3))
+        self.h = np.zeros(m.nv)
         self._backend = None
-        self._ix_qp = np.ix_(qd, self.pdofs)
-        self._ix_tc = np.ix_(self.torso_cols, self.torso_cols)
-        self._gravity = np.array([0.0, 0.0, self.g])
+        self._data_fn = qp_data_function(self, m.nbody)
+        self._data_call, self._bound_to = None, None
         import mujoco
 
         self._mj = mujoco
@@ -236,68 +255,35 @@ class ContactQP:
     # --- assembly -----------------------------------------------------------------
     def assemble(self, d, targets: Targets) -> None:
         """Write P, q, A, l, u for the state in ``d`` (kinematics, ``M``, ``qfrc_bias``,
-        ``qfrc_passive`` and ``cvel`` already computed on it)."""
-        mujoco = self._mj
-        m, nb, qd, pd = self.m, self.nb, self.qdofs, self.pdofs
-        nq = self.nqdd
+        ``qfrc_passive`` and ``cvel`` already computed on it): MuJoCo's Jacobians, then
+        one call of the compiled data Function (:mod:`controllers.wholebody_data`)."""
+        mujoco, m = self._mj, self.m
+        if self._bound_to is not d:  # bound to this MjData's arrays, once
+            self._data_call, self._bound_to = bind(self._data_fn, self, d), d
         mujoco.mj_fullM(m, d, self.M)
-        M, v = self.M, d.qvel
-        h = d.qfrc_bias - d.qfrc_passive
-        self.h = h
-        if len(pd):  # the prescribed joints' accelerations, and what they ask of the rest
-            hq = h[qd] + M[self._ix_qp] @ targets.joint_acc[pd - nb]
-        else:
-            hq = h
-        Jc, cb = self.Jc, self.corner_body
-        R = d.xmat[cb].reshape(-1, 3, 3)
-        self.corners[:] = d.xpos[cb] + (R @ self.corners_local[:, :, None])[:, :, 0]
-        for c in range(self.nc):
-            mujoco.mj_jac(m, d, Jc[c], None, self.corners[c], cb[c])
-        JD = self.JD
         for k, b in enumerate(self.feet):
-            r0 = self.r_feet + 6 * k
-            JF = self.JF[k]
+            JF, JD = self.JF[k], self.JD[k]
             mujoco.mj_jacBody(m, d, JF[:3], JF[3:], b)
             mujoco.mj_jacDot(m, d, JD[:3], JD[3:], d.xpos[b], b)
-            rhs = -((JD + self.k_foot * JF) @ v)
-            self.l[r0 : r0 + 6] = rhs
-            self.u[r0 : r0 + 6] = rhs
-        self.l[:nb] = self.u[:nb] = -hq[:nb]
-        tmax = self.tau_max[self.joint_of_col]
-        self.l[nb:nq] = -tmax - hq[nb:]
-        self.u[nb:nq] = tmax - hq[nb:]
-        jp, jr, jpd, jrd = self.jp, self.jr, self.jpd, self.jrd
-
-        # cost
-        P, q, w = self.P, self.q, self.w
-        P[:] = self.P_const
-        q[:] = 0.0
-        mujoco.mj_jacBody(m, d, jp, jr, self.torso)
-        mujoco.mj_jacDot(m, d, jpd, jrd, d.xpos[self.torso], self.torso)
-        tc = self.torso_cols
-        cz = pitch_row(d.xmat[self.torso].reshape(3, 3)[:, 2])  # its rate c' omega is dropped
-        j = cz @ jr[:, self.torso_dofs]
-        P[self._ix_tc] += w["pitch"] * np.outer(j, j)
-        q[tc] += w["pitch"] * j * (cz @ (jrd @ v) - targets.pitch_acc)
-        Rb = d.xmat[1].reshape(3, 3)[[0, 2]]  # world roll and yaw rows of the base
-        P[3:6, 3:6] += w["pelvis"] * Rb.T @ Rb
-        q[3:6] -= w["pelvis"] * Rb.T @ targets.pelvis_acc[[0, 2]]
-        q[self.joint_cols] -= w["posture"] * targets.joint_acc[self.joint_of_col]
-        cm_force = targets.cm_acc + self._gravity
-        q[nq:] -= w["cm"] * self.G.T @ cm_force
+        mujoco.mj_jacBody(m, d, None, self.jr, self.torso)
+        mujoco.mj_jacDot(m, d, None, self.jrd, d.xpos[self.torso], self.torso)
+        tg = self.targets
+        tg[0:3] = targets.cm_acc
+        tg[3] = targets.pitch_acc
+        tg[4:7] = targets.pelvis_acc
+        tg[7:] = targets.joint_acc
+        self._data_call()
 
     def solve(self, d, targets: Targets) -> Solution:
         """Assemble and solve; a failed solve gives ``status != 0`` and zero arrays."""
         self.assemble(d, targets)
-        Px = self.P[self.P_idx[0], self.P_idx[1]]
-        Ax = self._buf[self._src] * self._sign
-        self.Ax = Ax
+        Px, Ax = self.Px, self.Ax
         if self.solver == "osqp":
             y, status, iters = self._solve_osqp(Px, Ax)
         else:
             y, status, iters = self._solve_clarabel(Px, Ax)
         nv, nb, nq = self.nv, self.nb, self.nqdd
-        if status != 0 or not np.all(np.isfinite(y)):
+        if status != 0 or not np.isfinite(y).all():
             return Solution(np.zeros(nv), np.zeros(self.nu), np.zeros((self.nc, 3)),
                             self.corners.copy(), status or -1, iters)
         qdd = np.empty(nv)
@@ -307,7 +293,9 @@ class ContactQP:
         M, h = self.M, self.h
         # the base rows again, exactly: M_bb qdd_b = Jc_b^T f - h_b - M_ba qdd_a
         Jf = self.Jc.reshape(-1, nv).T @ f
-        qdd[:nb] = np.linalg.solve(M[:nb, :nb], Jf[:nb] - h[:nb] - M[:nb, nb:] @ qdd[nb:])
+        # LAPACK's gesv directly (np.linalg.solve calls the same routine, with 10 us of
+        # checks around it); M_bb is the base's positive definite block
+        qdd[:nb] = _gesv(M[:nb, :nb], Jf[:nb] - h[:nb] - M[:nb, nb:] @ qdd[nb:])[2]
         tau = M[nb:] @ qdd + h[nb:] - Jf[nb:]
         return Solution(qdd, tau, f.reshape(-1, 3).copy(), self.corners.copy(), 0, iters)
 

@@ -246,6 +246,59 @@ def bench_realtime(impulse_Ns: float = 17.0, rows=None) -> list[str]:
     return lines
 
 
+# (label, WholeBody parameters): the whole-body QP's alternatives, side by side
+WHOLEBODY_ROWS: list[tuple[str, dict]] = [
+    ("every dof in the QP", {}),
+    ("arms_outside_qp", {"arms_outside_qp": True}),
+]
+
+
+def bench_wholebody(repeats: int = 3, t_final: float = 3.0, pushes=(0.0, 20.0)) -> list[str]:
+    """TALOS under ``wholebody`` (template ``copr``): per-call time of the whole
+    ``control()`` (``solve_us``: the template, the QP's data, OSQP) pooled over
+    ``repeats`` trials of ``t_final`` s, standing and with a forward pulse at the torso
+    (10 ms, 0.2 s in), and each trial's wall time, for each row of
+    :data:`WHOLEBODY_ROWS`; the rows alternate, trial by trial."""
+    import controllers
+    from lab.core.humanoid import TIMESTEP_S
+    from lab.core.models import make_model
+
+    try:
+        robot = make_model("talos")
+    except ValueError as exc:
+        return [f"whole-body QP on TALOS: not run ({exc})"]
+    lines = [
+        f"whole-body QP on TALOS (template copr, 1 kHz), {t_final:g} s trials x {repeats}: "
+        "per-call solve_us [us] and wall time per trial [s]",
+        f"{'alternative':<34} {'push':>6} {'median':>7} {'p90':>7} {'p99':>7} {'max':>7} "
+        f"{'over 500':>9} {'wall median (min-max)':>22}",
+    ]
+    ctrls = {label: controllers.make("wholebody", robot, template="copr", **params)
+             for label, params in WHOLEBODY_ROWS}
+    for push in pushes:
+        dist = Impulse(push, t=0.2, link=-1, pulse_s=0.01) if push else None
+        us = {label: [] for label in ctrls}
+        walls = {label: [] for label in ctrls}
+        for rep in range(repeats + 1):  # the first round compiles and warms up
+            for label, ctrl in ctrls.items():
+                start = time.perf_counter()
+                traj = simulate(robot, ctrl, dist, t_final=t_final, dt=TIMESTEP_S,
+                                engine="mujoco")
+                if rep:
+                    walls[label].append(time.perf_counter() - start)
+                    us[label].extend(per_sample_solve_us(traj, ctrl.period_s))
+        for label in ctrls:
+            u = np.asarray(us[label])
+            u = u[np.isfinite(u)]
+            p50, p90, p99 = np.percentile(u, [50, 90, 99])
+            w = np.asarray(walls[label])
+            lines.append(
+                f"{label:<34} {push:5.1f}N {p50:7.0f} {p90:7.0f} {p99:7.0f} {u.max():7.0f} "
+                f"{int(np.sum(u > 500)):9d} {np.median(w):10.2f} ({w.min():.2f}-{w.max():.2f})"
+            )
+    return lines
+
+
 def main(repeats: int = 7) -> None:
     jit = "on" if jit_enabled() else "off"
     print(f"JIT: {jit} (BALANCE_LAB_JIT=0 to compare with CasADi's virtual machine)")
@@ -260,6 +313,8 @@ def main(repeats: int = 7) -> None:
     for line in bench_realtime():
         print(line)
     for line in bench_nmpc_rt():
+        print(line)
+    for line in bench_wholebody():
         print(line)
 
 

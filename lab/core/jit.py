@@ -162,23 +162,26 @@ def _compile_c(f: ca.Function, optimize: str) -> ca.Function:
 class Buffered:
     """A CasADi Function evaluated in place (``casadi.FunctionBuffer``): each input and
     output is a numpy array of its nonzeros (column-major), bound once, so a call
-    converts and allocates nothing.  ``args`` may pass arrays to bind instead of new
-    ones (another Buffered's outputs: the QP reads the QP data where they are
-    written).  Every input and output is bound: CasADi's HPIPM interface crashes on an
-    unbound one.  ``rebind``: bind the pointers anew before every call (a conic clears
-    its result pointers while it evaluates: bound once, HPIPM's step was written on
-    the first call only).  A failing evaluation raises ``RuntimeError`` as a call
-    does."""
+    converts and allocates nothing.  ``args`` and ``res`` may pass arrays to bind
+    instead of new ones (another Buffered's outputs: the QP reads the QP data where
+    they are written; MuJoCo's own arrays).  Every input and output is bound:
+    CasADi's HPIPM interface crashes on an unbound one.  ``rebind``: bind the
+    pointers anew before every call (a conic clears its result pointers while it
+    evaluates: bound once, HPIPM's step was written on the first call only).  A
+    failing evaluation raises ``RuntimeError`` as a call does."""
 
-    def __init__(self, fn: ca.Function, args: dict | None = None, rebind: bool = False):
+    def __init__(self, fn: ca.Function, args: dict | None = None, rebind: bool = False,
+                 res: dict | None = None):
         self.fn = fn
         self._buf, self._eval = fn.buffer()
-        args = args or {}
+        args, res = args or {}, res or {}
         self.args = [args[i] if i in args else np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
-        self.res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
-        for i, a in enumerate(self.args):
-            if a.dtype != np.float64 or not a.flags.c_contiguous or a.size != fn.nnz_in(i):
-                raise ValueError(f"input {i} of {fn.name()}: {fn.nnz_in(i)} contiguous doubles")
+        self.res = [res[i] if i in res else np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        sides = (("input", self.args, fn.nnz_in), ("output", self.res, fn.nnz_out))
+        for kind, arrays, nnz in sides:
+            for i, a in enumerate(arrays):
+                if a.dtype != np.float64 or not a.flags.c_contiguous or a.size != nnz(i):
+                    raise ValueError(f"{kind} {i} of {fn.name()}: {nnz(i)} contiguous doubles")
         self._views = [memoryview(a) for a in self.args], [memoryview(r) for r in self.res]
         self._rebind = bool(rebind)
         self._bind()
