@@ -37,7 +37,8 @@ import numpy as np
 
 from controllers.base import Command, SampledController
 from controllers.registry import register
-from controllers.wholebody_qp import QP_SOLVERS, ContactQP, Targets, pitch_row
+from controllers.wholebody_data import pitch_row
+from controllers.wholebody_qp import QP_SOLVERS, ContactQP
 from lab.core.jit import Buffered, compile_function
 
 SUB_STEP_S = 5e-4  # [s] step of a continuous template's state (linearly implicit Euler)
@@ -92,6 +93,50 @@ def compile_template(template_model, ctrl, period_s: float):
             if sym is ca.MX:
                 raise
     raise AssertionError("unreachable")
+
+
+def compile_measure(m, torso: int, K1: float, K2: float, mass: float):
+    """A builder: the template state and the tasks' PD targets on the robot as one
+    compiled Function ``measure(qpos, qvel, xmat, subtree_com, jcom, jr, params) ->
+    [xt, targets, cm, cm_vel, pitch]`` of MuJoCo's arrays (``jcom`` the Jacobian of the
+    robot's CM, ``jr`` the torso's rotational one); ``params = [ankle_x, pitch0,
+    cm_ref (3), q_rest (nu)]``.  ``xt`` is the module docstring's map; ``targets`` the
+    QP's ``[cm_acc; pitch_acc; pelvis_acc; joint_acc]`` with the template's two (the CM's
+    x and the pitch) left at 0 for the template to write; ``pitch`` the torso's
+    ``atan2(z_x, z_z)``, not less ``pitch0``."""
+    import casadi as ca
+
+    SX = ca.SX
+    nq, nv, nu = m.nq, m.nv, m.nu
+    qpos, qvel = SX.sym("qpos", nq), SX.sym("qvel", nv)
+    xmat, scom = SX.sym("xmat", 9 * m.nbody), SX.sym("subtree_com", 3 * m.nbody)
+    jcom, jr, par = SX.sym("jcom", 3 * nv), SX.sym("jr", 3 * nv), SX.sym("params", 5 + nu)
+    ankle_x, pitch0, cm_ref, q_rest = par[0], par[1], par[2:5], par[5:]
+    c = scom[3:6]  # the subtree of body 1, the base: the whole robot
+    dc = ca.reshape(jcom, nv, 3).T @ qvel
+    z = ca.reshape(xmat[9 * torso : 9 * torso + 9], 3, 3).T[:, 2]
+    pitch = ca.atan2(z[0], z[2])
+    phi = pitch - pitch0
+    dphi = ca.vertcat(*pitch_row(z)).T @ (ca.reshape(jr, nv, 3).T @ qvel)
+    s0 = (mass * (c[0] - ankle_x) - K2 * ca.sin(phi)) / K1
+    q0 = ca.asin(ca.fmin(ca.fmax(s0, -1.0), 1.0))
+    v0 = (mass * dc[0] - K2 * ca.cos(phi) * dphi) / (K1 * ca.cos(q0))
+    xt = ca.vertcat(q0, phi - q0, v0, dphi - v0)
+    kp, kd = PD_GAINS["cm_yz"]
+    cm_acc = -kp * (c - cm_ref) - kd * dc
+    R = ca.reshape(xmat[9:18], 3, 3).T  # the base's
+    kp, kd = PD_GAINS["pelvis"]
+    # small-angle roll and yaw of the pelvis (world): from R's off-diagonal terms
+    err = 0.5 * ca.vertcat(R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1])
+    pelvis_acc = -kp * err - kd * (R @ qvel[3:6])
+    kp, kd = PD_GAINS["posture"]
+    joint_acc = kp * (q_rest - qpos[nq - nu :]) - kd * qvel[nv - nu :]
+    targets = ca.vertcat(0.0, cm_acc[1:], 0.0, pelvis_acc, joint_acc)
+    names = ["qpos", "qvel", "xmat", "subtree_com", "jcom", "jr", "params"]
+    return compile_function(
+        "wholebody_measure", [qpos, qvel, xmat, scom, jcom, jr, par],
+        [ca.densify(o) for o in (xt, targets, c, dc, pitch)], names,
+        ["xt", "targets", "cm", "cm_vel", "pitch"])
 
 
 def _template_defaults(name: str, robot) -> dict:
@@ -181,13 +226,20 @@ class WholeBody(SampledController):
         import mujoco
 
         self._mujoco = mujoco
-        self.data = mujoco.MjData(robot.mj)
-        self._torso = robot.mj.body(TORSO).id
-        self._jp = np.zeros((3, robot.nv))
-        self._jr = np.zeros((3, robot.nv))
-        nb = robot.nv - robot.nu
-        self._q_rest = robot.rest_state[robot.nq - robot.nu : robot.nq].copy()
-        self._nb = nb
+        m = robot.mj
+        self.data = d = mujoco.MjData(m)
+        self._torso = m.body(TORSO).id
+        self._jcom, self._jr = np.zeros((3, robot.nv)), np.zeros((3, robot.nv))
+        self._params = np.zeros(5 + robot.nu)  # [ankle_x, pitch0, cm_ref, q_rest]
+        self._params[5:] = robot.rest_state[robot.nq - robot.nu : robot.nq]
+        self._xt, self._c, self._dc, self._phi = np.zeros(4), np.zeros(3), np.zeros(3), np.zeros(1)
+        flat = lambda a: a.reshape(-1)  # noqa: E731 - views of MuJoCo's own arrays
+        self._measure = Buffered(
+            compile_measure(m, self._torso, self._K1, self._K2, self._mass),
+            {0: d.qpos, 1: d.qvel, 2: flat(d.xmat), 3: flat(d.subtree_com),
+             4: flat(self._jcom), 5: flat(self._jr), 6: self._params},
+            res={0: self._xt, 1: self.qp.targets, 2: self._c, 3: self._dc, 4: self._phi})
+        self._nb = robot.nv - robot.nu
         self.reset(robot.rest_state)
 
     def default_trial(self):
@@ -199,6 +251,7 @@ class WholeBody(SampledController):
 
     # --- the template state ---------------------------------------------------------
     def _kinematics(self, x) -> None:
+        """MuJoCo's terms at robot state ``x`` and the compiled measure on them."""
         mj, m, d = self._mujoco, self.robot.mj, self.data
         d.qpos[:] = x[: m.nq]
         d.qvel[:] = x[m.nq : m.nq + m.nv]
@@ -208,28 +261,15 @@ class WholeBody(SampledController):
         mj.mj_comVel(m, d)
         mj.mj_passive(m, d)
         mj.mj_rne(m, d, 0, d.qfrc_bias)
-
-    def _cm(self):
-        """(CM position, CM velocity) of the robot in ``self.data`` [m, m/s]."""
-        m, d = self.robot.mj, self.data
-        mj = self._mujoco
-        mj.mj_jacSubtreeCom(m, d, self._jp, 1)
-        return d.subtree_com[1].copy(), self._jp @ d.qvel
-
-    def _pitch(self):
-        """(torso pitch from rest, its rate) [rad, rad/s]: ``phi = atan2(z_x, z_z)`` of
-        the torso's z axis, ``phi' = c . omega`` (:func:`controllers.wholebody_qp.pitch_row`)."""
-        d = self.data
-        z = d.xmat[self._torso].reshape(3, 3)[:, 2]
-        self._mujoco.mj_jacBody(self.robot.mj, d, self._jp, self._jr, self._torso)
-        rate = float(pitch_row(z) @ (self._jr @ d.qvel))
-        return math.atan2(z[0], z[2]) - self._pitch0, rate
+        mj.mj_jacSubtreeCom(m, d, self._jcom, 1)
+        mj.mj_jacBody(m, d, None, self._jr, self._torso)
+        self._measure()
 
     def template_state(self, x) -> np.ndarray:
         """The template's ``[q0, q1, v0, v1]`` measured on robot state ``x`` (see the
         module docstring for the map)."""
         self._kinematics(self._state(x))
-        return self._template_from_data()
+        return self._xt.copy()
 
     def _state(self, x) -> np.ndarray:
         x = np.asarray(x, dtype=float)
@@ -238,33 +278,23 @@ class WholeBody(SampledController):
                              "finite numbers, [qpos; qvel] of the robot")
         return x
 
-    def _template_from_data(self) -> np.ndarray:
-        c, dc = self._cm()
-        phi, dphi = self._pitch()
-        self._c, self._dc = c, dc
-        s0 = (self._mass * (c[0] - self._ankle_x) - self._K2 * math.sin(phi)) / self._K1
-        q0 = math.asin(min(max(s0, -1.0), 1.0))
-        v0 = (self._mass * dc[0] - self._K2 * math.cos(phi) * dphi) / (self._K1 * math.cos(q0))
-        return np.array([q0, phi - q0, v0, dphi - v0])
-
     # --- the protocol ---------------------------------------------------------------
     def reset(self, x0) -> None:
         """The template's ankle from the soles at ``x0`` (where the rest CM's ground
         point sits relative to them), the CM's height and lateral place held from
         ``x0``, the template controller reset on the template state at ``x0``."""
         x0 = self._state(x0)
-        robot, d = self.robot, self.data
-        rest = robot.rest_state
-        self._pitch0 = 0.0
-        self._kinematics(rest)
+        d, par = self.data, self._params
+        self._kinematics(self.robot.rest_state)
         feet_rest = np.mean([d.xpos[b] for b in self.qp.feet], axis=0)
-        self._pitch0 = self._pitch()[0]
-        cm_rest = self._cm()[0]
+        pitch0, cm_rest = float(self._phi[0]), self._c.copy()
         self._kinematics(x0)
         feet = np.mean([d.xpos[b] for b in self.qp.feet], axis=0)
-        self._ankle_x = float(feet[0] + cm_rest[0] - feet_rest[0])
-        self._cm_ref = self._cm()[0]
-        xt = self._template_from_data()
+        par[0] = feet[0] + cm_rest[0] - feet_rest[0]  # the template's ankle
+        par[1] = pitch0
+        par[2:5] = self._c  # the CM's height and lateral place, held
+        self._measure()
+        xt = self._xt.copy()
         self._u_safe = None
         self.qp.reset()
         self._reset_template(xt)
@@ -292,7 +322,7 @@ class WholeBody(SampledController):
             self._tmpl_tau, self._z = out[:2].copy(), out[2 : 2 + nz].copy()
             return float(out[2 + nz]), float(out[3 + nz])
         if t >= self._next_sample - 1e-12:
-            self._tmpl_tau = np.asarray(ctrl.control(t, xt).u, float).ravel()
+            self._tmpl_tau = np.asarray(ctrl.control(t, xt.copy()).u, float).ravel()
             self._next_sample = t + ctrl.period_s
         second[:] = self._tmpl_tau
         call()
@@ -300,23 +330,11 @@ class WholeBody(SampledController):
 
     def control(self, t, x) -> Command:
         start = time.perf_counter()
-        x = self._state(x)
-        self._kinematics(x)
-        xt = self._template_from_data()
-        xdd, pdd = self._template_targets(float(t), xt)
-        d, nb = self.data, self._nb
-        kp, kd = PD_GAINS["cm_yz"]
-        cm_acc = -kp * (self._c - self._cm_ref) - kd * self._dc
-        cm_acc[0] = xdd
-        R = d.xmat[1].reshape(3, 3)
-        kp_p, kd_p = PD_GAINS["pelvis"]
-        # small-angle roll and yaw of the pelvis (world): from R's off-diagonal terms
-        err = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-        omega = R @ d.qvel[3:6]
-        pelvis_acc = -kp_p * err - kd_p * omega
-        kq, kv = PD_GAINS["posture"]
-        joint_acc = kq * (self._q_rest - d.qpos[self.robot.nq - self.robot.nu :]) - kv * d.qvel[nb:]
-        sol = self.qp.solve(d, Targets(cm_acc, pdd, pelvis_acc, joint_acc))
+        self._kinematics(self._state(x))  # the template state and the PD targets
+        xdd, pdd = self._template_targets(float(t), self._xt)
+        tg, nb = self.qp.targets, self._nb
+        tg[0], tg[3] = xdd, pdd
+        sol = self.qp.solve(self.data)
         if sol.status == 0:
             u = np.minimum(np.maximum(sol.tau, -self.qp.tau_max), self.qp.tau_max)
             self._u_safe = u

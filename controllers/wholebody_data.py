@@ -25,6 +25,15 @@ INPUTS = ("M", "JF", "JD", "qvel", "qfrc_bias", "qfrc_passive", "xpos", "xmat", 
 OUTPUTS = ("Ax", "Px", "q", "l", "u", "Jc", "corners", "h")
 
 
+def pitch_row(z) -> tuple:
+    """``c`` with ``phi' = c . omega`` for the pitch ``phi = atan2(z_x, z_z)`` of a body
+    whose z axis is ``z`` and whose angular velocity is ``omega`` (world):
+    ``c = (-z_y z_x / n, 1, -z_y z_z / n)``, ``n = z_x^2 + z_z^2`` (numbers or CasADi
+    expressions alike)."""
+    n = z[0] * z[0] + z[2] * z[2]
+    return (-z[1] * z[0] / n, 1.0, -z[1] * z[2] / n)
+
+
 def _rows(flat, nrow: int, ncol: int):
     """The (nrow, ncol) matrix whose row-major entries are ``flat``."""
     return ca.reshape(flat, ncol, nrow).T
@@ -94,8 +103,7 @@ def qp_data_function(qp, nbody: int) -> ca.Function:
     q = SX.zeros(qp.n)
     t = qp.torso
     z = R_of(t)[:, 2]
-    n2 = z[0] * z[0] + z[2] * z[2]
-    cz = ca.vertcat(-z[1] * z[0] / n2, 1.0, -z[1] * z[2] / n2)  # pitch_row(z)
+    cz = ca.vertcat(*pitch_row(z))
     jr, jrd = _rows(jr_in, 3, nv), _rows(jrd_in, 3, nv)
     j = (cz.T @ jr[:, qp.torso_dofs.tolist()]).T
     outer = j @ j.T
@@ -116,6 +124,33 @@ def qp_data_function(qp, nbody: int) -> ca.Function:
     ins = [M_in, JF_in, JD_in, v, bias, passive, xpos, xmat, jr_in, jrd_in, tg]
     return compile_function("qp_data", ins, [ca.densify(o) for o in outs], list(INPUTS),
                             list(OUTPUTS))
+
+
+def post_function(qp) -> ca.Function:
+    """The compiled ``qp_post(y, M, h, Jc, targets) -> [qdd, tau, f]`` of ``qp``: the
+    solution's accelerations (the prescribed joints' from ``targets``) with the base's
+    six recomputed from its rows, ``M_bb qdd_b = (Jc^T f - h)_b - M_ba qdd_a``, so that
+    ``(qdd, tau, f)`` satisfy all ``nv`` equations of motion to round-off whatever the
+    solver's tolerance; the joints' torques ``tau = (M qdd + h - Jc^T f)_a``."""
+    SX = ca.SX
+    nv, nb, nu, nc, nq = qp.nv, qp.nb, qp.nu, qp.nc, qp.nqdd
+    y, M_in, h = SX.sym("y", qp.n), SX.sym("M", nv * nv), SX.sym("h", nv)
+    Jc_in, tg = SX.sym("Jc", nc * 3 * nv), SX.sym("targets", 7 + nu)
+    M, Jc = _rows(M_in, nv, nv), _rows(Jc_in, 3 * nc, nv)
+    acc = [None] * nv
+    for i, dof in enumerate(qp.qdofs):
+        acc[dof] = y[i]
+    for dof in qp.pdofs:
+        acc[dof] = tg[7 + dof - nb]
+    qa = ca.vertcat(*acc[nb:])
+    f = y[nq:]
+    Jf = Jc.T @ f
+    qb = ca.solve(M[:nb, :nb], Jf[:nb] - h[:nb] - M[:nb, nb:] @ qa)
+    qdd = ca.vertcat(qb, qa)
+    tau = M[nb:, :] @ qdd + h[nb:] - Jf[nb:]
+    return compile_function("qp_post", [y, M_in, h, Jc_in, tg],
+                            [ca.densify(o) for o in (qdd, tau, f)],
+                            ["y", "M", "h", "Jc", "targets"], ["qdd", "tau", "f"])
 
 
 def bind(fn: ca.Function, qp, d):

@@ -28,9 +28,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg.lapack import dgesv as _gesv
 
-from controllers.wholebody_data import bind, qp_data_function
+from controllers.wholebody_data import bind, post_function, qp_data_function
+from lab.core.jit import Buffered
 
 QP_SOLVERS = ("osqp", "clarabel")
 INF = 1e30  # OSQP's infinity: a bound at or beyond it is no bound
@@ -69,14 +69,6 @@ class Targets:
     pitch_acc: float
     pelvis_acc: np.ndarray
     joint_acc: np.ndarray
-
-
-def pitch_row(z) -> np.ndarray:
-    """``c`` with ``phi' = c . omega`` for the pitch ``phi = atan2(z_x, z_z)`` of a body
-    whose z axis is ``z`` and whose angular velocity is ``omega`` (world):
-    ``c = (-z_y z_x / n, 1, -z_y z_z / n)``, ``n = z_x^2 + z_z^2``."""
-    n = z[0] * z[0] + z[2] * z[2]
-    return np.array([-z[1] * z[0] / n, 1.0, -z[1] * z[2] / n])
 
 
 def _ancestor_dofs(m, body: int) -> np.ndarray:
@@ -247,16 +239,21 @@ class ContactQP:
         self.h = np.zeros(m.nv)
         self._backend = None
         self._data_fn = qp_data_function(self, m.nbody)
+        self._y = np.zeros(n)
+        self._post = Buffered(post_function(self), {0: self._y, 1: self.M.reshape(-1),
+                                                    2: self.h, 3: self.Jc.reshape(-1),
+                                                    4: self.targets})
         self._data_call, self._bound_to = None, None
         import mujoco
 
         self._mj = mujoco
 
     # --- assembly -----------------------------------------------------------------
-    def assemble(self, d, targets: Targets) -> None:
+    def assemble(self, d, targets: Targets | None = None) -> None:
         """Write P, q, A, l, u for the state in ``d`` (kinematics, ``M``, ``qfrc_bias``,
         ``qfrc_passive`` and ``cvel`` already computed on it): MuJoCo's Jacobians, then
-        one call of the compiled data Function (:mod:`controllers.wholebody_data`)."""
+        one call of the compiled data Function (:mod:`controllers.wholebody_data`).
+        ``targets`` None: the ones already written in ``self.targets``."""
         mujoco, m = self._mj, self.m
         if self._bound_to is not d:  # bound to this MjData's arrays, once
             self._data_call, self._bound_to = bind(self._data_fn, self, d), d
@@ -267,37 +264,31 @@ class ContactQP:
             mujoco.mj_jacDot(m, d, JD[:3], JD[3:], d.xpos[b], b)
         mujoco.mj_jacBody(m, d, None, self.jr, self.torso)
         mujoco.mj_jacDot(m, d, None, self.jrd, d.xpos[self.torso], self.torso)
-        tg = self.targets
-        tg[0:3] = targets.cm_acc
-        tg[3] = targets.pitch_acc
-        tg[4:7] = targets.pelvis_acc
-        tg[7:] = targets.joint_acc
+        if targets is not None:
+            tg = self.targets
+            tg[0:3] = targets.cm_acc
+            tg[3] = targets.pitch_acc
+            tg[4:7] = targets.pelvis_acc
+            tg[7:] = targets.joint_acc
         self._data_call()
 
-    def solve(self, d, targets: Targets) -> Solution:
-        """Assemble and solve; a failed solve gives ``status != 0`` and zero arrays."""
+    def solve(self, d, targets: Targets | None = None) -> Solution:
+        """Assemble and solve (``targets`` as in :meth:`assemble`); a failed solve gives
+        ``status != 0`` and zero arrays."""
         self.assemble(d, targets)
         Px, Ax = self.Px, self.Ax
         if self.solver == "osqp":
             y, status, iters = self._solve_osqp(Px, Ax)
         else:
             y, status, iters = self._solve_clarabel(Px, Ax)
-        nv, nb, nq = self.nv, self.nb, self.nqdd
         if status != 0 or not np.isfinite(y).all():
-            return Solution(np.zeros(nv), np.zeros(self.nu), np.zeros((self.nc, 3)),
+            return Solution(np.zeros(self.nv), np.zeros(self.nu), np.zeros((self.nc, 3)),
                             self.corners.copy(), status or -1, iters)
-        qdd = np.empty(nv)
-        qdd[self.qdofs] = y[:nq]
-        qdd[self.pdofs] = targets.joint_acc[self.pdofs - nb]
-        f = y[nq:]
-        M, h = self.M, self.h
-        # the base rows again, exactly: M_bb qdd_b = Jc_b^T f - h_b - M_ba qdd_a
-        Jf = self.Jc.reshape(-1, nv).T @ f
-        # LAPACK's gesv directly (np.linalg.solve calls the same routine, with 10 us of
-        # checks around it); M_bb is the base's positive definite block
-        qdd[:nb] = _gesv(M[:nb, :nb], Jf[:nb] - h[:nb] - M[:nb, nb:] @ qdd[nb:])[2]
-        tau = M[nb:] @ qdd + h[nb:] - Jf[nb:]
-        return Solution(qdd, tau, f.reshape(-1, 3).copy(), self.corners.copy(), 0, iters)
+        self._y[:] = y
+        self._post()  # the base rows again, exactly (controllers.wholebody_data.post_function)
+        qdd, tau, f = self._post.res
+        return Solution(qdd.copy(), tau.copy(), f.reshape(-1, 3).copy(), self.corners.copy(), 0,
+                        iters)
 
     def reset(self) -> None:
         """Forget the solver's state (warm start, adapted step size): the next solve

@@ -293,3 +293,17 @@ def test_the_terminal_table_leaves_a_missing_number_empty(capsys):
     lqr = next(line for line in out.splitlines() if line.startswith("lqr"))
     assert lqr.split() == ["lqr"]  # its paper cell is empty
     assert "23" in out
+
+
+def test_bench_wholebody_prints_a_row_per_alternative_and_push():
+    """The whole-body benchmark's table: one row per alternative and push, each with its
+    percentiles in order (median <= p90 <= p99 <= max) and a wall time."""
+    pytest.importorskip("mujoco")
+    from lab.cli import bench
+
+    lines = bench.bench_wholebody(repeats=1, t_final=0.1, pushes=(0.0,))
+    rows = lines[2:]
+    assert [r.split("  ")[0].strip() for r in rows] == [lbl for lbl, _ in bench.WHOLEBODY_ROWS]
+    for row in rows:
+        p50, p90, p99, top = (float(v) for v in row.split("N")[1].split()[:4])
+        assert 0 < p50 <= p90 <= p99 <= top

@@ -246,16 +246,18 @@ def bench_realtime(impulse_Ns: float = 17.0, rows=None) -> list[str]:
     return lines
 
 
-# (label, WholeBody parameters): the whole-body QP's alternatives, side by side
+# (label, WholeBody parameters): the whole-body controller's alternatives, side by side
 WHOLEBODY_ROWS: list[tuple[str, dict]] = [
-    ("every dof in the QP", {}),
-    ("arms_outside_qp", {"arms_outside_qp": True}),
+    ("copr, every dof in the QP", {"template": "copr"}),
+    ("copr, arms_outside_qp", {"template": "copr", "arms_outside_qp": True}),
+    ("copr_hip, every dof in the QP", {"template": "copr_hip"}),
+    ("lqr, every dof in the QP", {"template": "lqr"}),
 ]
 
 
 def bench_wholebody(repeats: int = 3, t_final: float = 3.0, pushes=(0.0, 20.0)) -> list[str]:
-    """TALOS under ``wholebody`` (template ``copr``): per-call time of the whole
-    ``control()`` (``solve_us``: the template, the QP's data, OSQP) pooled over
+    """TALOS under ``wholebody``: per-call time of the whole ``control()``
+    (``solve_us``: the template state, the template, the QP's data, OSQP) pooled over
     ``repeats`` trials of ``t_final`` s, standing and with a forward pulse at the torso
     (10 ms, 0.2 s in), and each trial's wall time, for each row of
     :data:`WHOLEBODY_ROWS`; the rows alternate, trial by trial."""
@@ -268,12 +270,12 @@ def bench_wholebody(repeats: int = 3, t_final: float = 3.0, pushes=(0.0, 20.0)) 
     except ValueError as exc:
         return [f"whole-body QP on TALOS: not run ({exc})"]
     lines = [
-        f"whole-body QP on TALOS (template copr, 1 kHz), {t_final:g} s trials x {repeats}: "
+        f"whole-body controller on TALOS (1 kHz), {t_final:g} s trials x {repeats}: "
         "per-call solve_us [us] and wall time per trial [s]",
         f"{'alternative':<34} {'push':>6} {'median':>7} {'p90':>7} {'p99':>7} {'max':>7} "
         f"{'over 500':>9} {'wall median (min-max)':>22}",
     ]
-    ctrls = {label: controllers.make("wholebody", robot, template="copr", **params)
+    ctrls = {label: controllers.make("wholebody", robot, **params)
              for label, params in WHOLEBODY_ROWS}
     for push in pushes:
         dist = Impulse(push, t=0.2, link=-1, pulse_s=0.01) if push else None
