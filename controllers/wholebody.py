@@ -170,7 +170,7 @@ class WholeBody(SampledController):
 
     def __init__(self, robot, template="copr", template_params=None, qp_solver="osqp",
                  period_s=1e-3, foot_margin_m=0.002, friction=0.7, sole_inset_m=0.0,
-                 qp_eps=1e-5, qp_max_iter=4000, arms_outside_qp=False, weights=None):
+                 qp_eps=1e-4, qp_max_iter=4000, arms_outside_qp=False, weights=None):
         import controllers
         from lab.core.humanoid import fit_template
         from lab.core.models import build_model

@@ -106,7 +106,7 @@ class ContactQP:
     """
 
     def __init__(self, robot, *, solver="osqp", friction=0.7, sole_inset_m=0.0,
-                 k_foot=20.0, weights=None, eps=1e-5, max_iter=4000, torso="torso_2_link",
+                 k_foot=20.0, weights=None, eps=1e-4, max_iter=4000, torso="torso_2_link",
                  arms_outside=False):
         if solver not in QP_SOLVERS:
             raise ValueError(f"qp_solver = {solver!r} is not allowed: choose one of {QP_SOLVERS}")

@@ -98,9 +98,12 @@ def test_qp_solution_keeps_friction_unilateral_torque_limits_and_still_feet(robo
     ctrl.control(0.0, x)
     sol = ctrl.last_solution
     f = sol.forces_N
-    # OSQP stops at a primal residual of eps_abs + eps_rel |Ax| = 1e-5 (1 + ~1e3 N):
-    # 1e-2 N bounds it, a violation of the model would be of the order of the forces
-    tol = 1e-2
+    # OSQP stops at a primal residual of eps_abs + eps_rel |Ax| = eps (1 + ~1e3 N), and
+    # the exact recomputation of the base accelerations moves the torque rows by as much
+    # again: 2 eps (1 + 1e3) bounds both (0.2 N at the default 1e-4); a violation of the
+    # model would be of the order of the forces
+    eps = ctrl.qp.eps
+    tol = 2 * eps * (1 + 1e3)
     assert np.all(f[:, 2] >= -tol)
     assert np.all(np.abs(f[:, 0]) <= FRICTION * f[:, 2] + tol)
     assert np.all(np.abs(f[:, 1]) <= FRICTION * f[:, 2] + tol)
@@ -117,8 +120,9 @@ def test_qp_solution_keeps_friction_unilateral_torque_limits_and_still_feet(robo
         mujoco.mj_objectAcceleration(m, d, mujoco.mjtObj.mjOBJ_BODY, body, acc, 0)
         acc[3:] += m.opt.gravity  # MuJoCo's body accelerations carry -gravity
         # the feet rows hold to the solver's tolerance, and the exact recomputation of
-        # the base accelerations moves them by as much again: 1e-3 m/s^2, rad/s^2
-        np.testing.assert_allclose(acc, 0.0, atol=1e-3)
+        # the base accelerations moves them by as much again: eps (1 + |rhs| ~ 10) twice,
+        # with a factor 5 of room: 100 eps [m/s^2, rad/s^2]
+        np.testing.assert_allclose(acc, 0.0, atol=100 * eps)
 
 
 def test_osqp_and_clarabel_agree(robot):
