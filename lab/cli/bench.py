@@ -251,7 +251,7 @@ WHOLEBODY_ROWS: list[tuple[str, dict]] = [
     ("copr, every dof in the QP", {"template": "copr"}),
     ("copr, arms_outside_qp", {"template": "copr", "arms_outside_qp": True}),
     ("copr_hip, every dof in the QP", {"template": "copr_hip"}),
-    ("copr_hip, qp_eps 1e-4", {"template": "copr_hip", "qp_eps": 1e-4}),
+    ("copr_hip, qp_eps 1e-5", {"template": "copr_hip", "qp_eps": 1e-5}),
     ("lqr, every dof in the QP", {"template": "lqr"}),
 ]
 
